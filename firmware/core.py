@@ -1,0 +1,87 @@
+"""The firmware control core: one fixed-rate step from sensor readings to motor commands.
+
+Pure: no I/O, no clock, no allocation after construction. The I/O shells (CAN, later serial)
+read the sensors, call `step` once per period and send what it returns.
+
+Per motor: encoder odometry -> wheel speed (Q16 rad/s); current ADC -> current magnitude (Q16 A);
+then the selected controller computes the setpoint (Q16 V in voltage mode).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .encoder import EncoderOdometry
+from .fixedpoint import clamp, to_q
+from .pid import PidQ16
+
+MODE_VOLTAGE = 0
+MODE_CURRENT = 1
+
+
+@dataclass(frozen=True)
+class FirmwareConfig:
+    """What the board is flashed with: sensor scalings, period, limits and controller settings."""
+    ts: float
+    counts_per_rev: int
+    encoder_modulus: int
+    wheel_radius: float
+    adc_counts_per_amp: float
+    voltage_limit: float          # the controller's output range is +-voltage_limit (V)
+    speed_ref: float              # ground speed setpoint (m/s)
+    open_loop_voltage: float = 3.0
+    pid_kp: float = 10.0          # V per wheel rad/s
+    pid_ki: float = 0.7           # V per wheel rad
+    pid_kd: float = 0.01          # V*s per wheel rad/s
+
+
+class OpenLoop:
+    """Constant armature voltage: the paper's open-loop case."""
+    mode = MODE_VOLTAGE
+
+    def __init__(self, config: FirmwareConfig):
+        self.u_q = to_q(max(-config.voltage_limit, min(config.voltage_limit, config.open_loop_voltage)))
+
+    def update(self, motor: int, speed_q: int, current_q: int) -> int:
+        return self.u_q
+
+
+class PidSpeed:
+    """The paper's PID speed loop on each wheel, setpoint the constant reference speed."""
+    mode = MODE_VOLTAGE
+
+    def __init__(self, config: FirmwareConfig):
+        lim = config.voltage_limit
+        self.ref_q = to_q(config.speed_ref / config.wheel_radius)
+        self.loops = tuple(PidQ16(config.pid_kp, config.pid_ki, config.pid_kd, config.ts, -lim, lim)
+                           for _ in range(2))
+
+    def update(self, motor: int, speed_q: int, current_q: int) -> int:
+        return self.loops[motor].update(self.ref_q, speed_q)
+
+
+CONTROLLERS = {"open-loop": OpenLoop, "pid": PidSpeed}
+
+
+class FirmwareCore:
+    def __init__(self, config: FirmwareConfig, controller: str):
+        if controller not in CONTROLLERS:
+            raise ValueError(f"unknown controller {controller!r}; choose from {', '.join(CONTROLLERS)}")
+        self.config = config
+        self.controller = CONTROLLERS[controller](config)
+        self.mode = self.controller.mode
+        self.odometry = tuple(EncoderOdometry(config.counts_per_rev, config.encoder_modulus, config.ts)
+                              for _ in range(2))
+        self.amps_per_count_q = to_q(1.0 / config.adc_counts_per_amp)
+        self.limit_q = to_q(config.voltage_limit)
+        self.speed_q = [0, 0]
+        self.current_q = [0, 0]
+        self.command_q = [0, 0]
+
+    def step(self, counts: tuple[int, int], adc: tuple[int, int]) -> list[int]:
+        """One control period: sensor readings in, the two setpoints (Q16, unit by `mode`) out."""
+        for m in (0, 1):
+            self.speed_q[m] = self.odometry[m].update(counts[m])
+            self.current_q[m] = adc[m] * self.amps_per_count_q
+            u = self.controller.update(m, self.speed_q[m], self.current_q[m])
+            self.command_q[m] = clamp(u, -self.limit_q, self.limit_q)
+        return self.command_q

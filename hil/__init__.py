@@ -1,0 +1,1 @@
+"""Hardware-in-the-loop orchestration: scenarios, offline and bus runs, run records, figures, CLI."""

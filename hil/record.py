@@ -1,0 +1,133 @@
+"""The run record: one row per control step and motor, the metrics computed from it, and the
+files a run writes (run.json, timeseries.csv, figure.png).
+
+Offline and bus runs both fill a `RunRecord`, so their metrics come from the same code.
+
+Row k describes the control period [t_k, t_k + Ts). Sampled at t_k: s, v, alpha_deg, omega, e_a,
+t_mech, p_out = t_mech*omega, xi. Means over the period: v_a (held by the H-bridge), i_a (the
+charge through the armature divided by Ts), p_in = v_a*i_a and t_em = Ka*i_a. So sum(p_in)*Ts is
+the electrical energy exactly, not a sampled approximation.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+SHARED_COLUMNS = ("t", "s", "v", "alpha_deg", "xi")
+MOTOR_COLUMNS = ("v_a", "t_mech", "i_a", "omega", "p_in", "p_out", "e_a", "t_em")
+CSV_COLUMNS = ("t", "motor", "s", "v", "alpha_deg", "v_a", "t_mech", "i_a", "omega", "p_in",
+               "p_out", "e_a", "xi", "t_em")
+UNITS = {"t": "s", "s": "m", "v": "m/s", "alpha_deg": "deg", "xi": "1", "v_a": "V", "t_mech": "N*m",
+         "i_a": "A", "omega": "rad/s", "p_in": "W", "p_out": "W", "e_a": "V", "t_em": "N*m"}
+
+
+class RunRecord:
+    """Preallocated arrays for n steps; `meta` carries what the run was."""
+
+    def __init__(self, n_steps: int, meta: dict):
+        self.n = n_steps
+        self.meta = dict(meta)
+        self.shared = {c: np.zeros(n_steps) for c in SHARED_COLUMNS}
+        self.motor = {c: np.zeros((n_steps, 2)) for c in MOTOR_COLUMNS}
+        self.step_time_ns = np.zeros(n_steps, dtype=np.int64)
+        self.saturated = np.zeros((n_steps, 2), dtype=bool)
+
+    # -- metrics -----------------------------------------------------------------------------
+    def metrics(self) -> dict:
+        m = self.meta
+        ts, n = m["ts"], self.n
+        t, s, v = self.shared["t"], self.shared["s"], self.shared["v"]
+        p_total = self.motor["p_in"].sum(axis=1)
+        length = m["terrain_length_m"]
+        # s is sampled at the start of each period; the final position is the record's last s
+        # advanced by the last period, which the runner passes as distance_m.
+        s_all = np.append(s, m["final_s_m"])
+        t_all = np.append(t, t[-1] + ts if n else 0.0)
+        over = np.nonzero(s_all >= length)[0]
+        crossing = None
+        if over.size:
+            k = int(over[0])
+            if k == 0:
+                crossing = 0.0
+            else:   # interpolate between the samples either side of the finish line
+                frac = (length - s_all[k - 1]) / (s_all[k] - s_all[k - 1])
+                crossing = float(t_all[k - 1] + frac * ts)
+        energy = float(p_total.sum() * ts)
+        return {
+            "crossed": crossing is not None,
+            "crossing_time_s": crossing,
+            "distance_m": float(m["final_s_m"]),
+            "energy_j": energy,
+            "energy_drawn_j": float(np.maximum(self.motor["p_in"], 0.0).sum() * ts),
+            "avg_power_w": energy / (n * ts),
+            "peak_power_w": float(p_total.max()),
+            "speed_rms_error_mps": float(np.sqrt(np.mean((v - m["speed_ref_mps"]) ** 2))),
+            "peak_current_a": float(np.abs(self.motor["i_a"]).max()),
+            "voltage_saturated_fraction": float(self.saturated.mean()),
+            "step_time_us_median": float(np.median(self.step_time_ns) / 1000.0),
+        }
+
+    def run_json(self) -> dict:
+        return {**self.meta, **self.metrics()}
+
+    # -- files -------------------------------------------------------------------------------
+    def write_csv(self, path: Path) -> None:
+        cols = {**{c: self.shared[c] for c in SHARED_COLUMNS}}
+        with open(path, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(CSV_COLUMNS)
+            for k in range(self.n):
+                for mtr in (0, 1):
+                    w.writerow([mtr if c == "motor" else
+                                repr(float(cols[c][k] if c in cols else self.motor[c][k, mtr]))
+                                for c in CSV_COLUMNS])
+
+
+def read_timeseries(path: str | Path) -> dict[str, np.ndarray]:
+    """Read a timeseries.csv back: every column as an array over rows (both motors interleaved)."""
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return {c: np.array([float(r[c]) for r in rows]) for c in CSV_COLUMNS}
+
+
+def write_outputs(out_dir: str | Path, files: dict[str, callable]) -> None:
+    """Write a run's files all or nothing: each writer fills a file in a temporary folder beside
+    out_dir, and only when every one succeeded are they moved into out_dir."""
+    out = Path(out_dir)
+    parent = out.resolve().parent
+    if out.exists() and not out.is_dir():
+        raise OSError(f"output path {out} exists and is not a folder")
+    if not parent.is_dir():
+        raise OSError(f"cannot write to {out}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
+        raise OSError(f"cannot write to {out}: permission denied")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=parent))
+    try:
+        for name, writer in files.items():
+            writer(tmp / name)
+        out.mkdir(exist_ok=True)
+        for name in files:
+            os.replace(tmp / name, out / name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def write_json(path: Path, doc: dict) -> None:
+    with open(path, "w") as fh:
+        json.dump(doc, fh, indent=2, allow_nan=False, default=_jsonable)
+        fh.write("\n")
+
+
+def _jsonable(x):
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")

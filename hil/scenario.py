@@ -1,0 +1,53 @@
+"""A run's settings, and the firmware configuration flashed for it."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from firmware.core import FirmwareConfig
+from plant_emulator.params import RobotParams, load_params
+from plant_emulator.terrain import Terrain, load_terrain
+
+# The paper: a 14 s run sampled at Ts = 20 ms.
+DEFAULT_TS = 0.02
+DEFAULT_DURATION = 14.0
+# The paper does not give its speed setpoint. 0.35 m/s crosses the 4.3 m ditch well within the
+# 14 s at the paper's PID gains (the level sections at the setpoint, the uphill somewhat slower).
+DEFAULT_SPEED_REF = 0.35
+DEFAULT_OPEN_LOOP_VOLTAGE = 3.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    controller: str
+    terrain: Terrain
+    params: RobotParams
+    seed: int = 0
+    duration: float = DEFAULT_DURATION
+    ts: float = DEFAULT_TS
+    speed_ref: float = DEFAULT_SPEED_REF
+    open_loop_voltage: float = DEFAULT_OPEN_LOOP_VOLTAGE
+    controller_options: dict = field(default_factory=dict)
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.duration / self.ts))
+
+    @property
+    def voltage_limit(self) -> float:
+        return self.params.battery_voltage
+
+    def firmware_config(self) -> FirmwareConfig:
+        p = self.params
+        return FirmwareConfig(
+            ts=self.ts, counts_per_rev=p.encoder_counts_per_rev, encoder_modulus=p.encoder_modulus,
+            wheel_radius=p.wheel_radius, adc_counts_per_amp=p.current_adc_counts_per_amp,
+            voltage_limit=self.voltage_limit, speed_ref=self.speed_ref,
+            open_loop_voltage=self.open_loop_voltage)
+
+
+def make_scenario(controller: str, terrain: str = "ditch", params: str | None = None, **kw) -> Scenario:
+    """Build a scenario from command-line style names: terrain name or file, parameter file."""
+    if kw.get("duration") is not None and kw["duration"] <= 0:
+        raise ValueError(f"duration must be > 0 s, got {kw['duration']}")
+    kw = {k: v for k, v in kw.items() if v is not None}
+    return Scenario(controller=controller, terrain=load_terrain(terrain), params=load_params(params), **kw)

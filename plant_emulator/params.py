@@ -1,0 +1,154 @@
+"""Robot parameters: one JSON file, every value with its unit and provenance.
+
+`load_params(path)` reads and checks a file; `parse_params(doc)` checks an already-parsed mapping.
+Both raise `ParamsError` naming the offending key: a missing, unknown or non-physical value is an
+error, never a silent default.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, fields
+from importlib import resources
+from pathlib import Path
+
+PROVENANCES = ("sourced", "derived", "assumed")
+
+
+class ParamsError(ValueError):
+    """A parameter file that cannot be used; the message names the file and the key."""
+
+
+@dataclass(frozen=True)
+class RobotParams:
+    wheel_radius: float
+    track_width: float
+    encoder_counts_per_rev: int
+    encoder_modulus: int
+    current_adc_counts_per_amp: float
+    current_adc_full_scale: int
+    current_adc_noise: float
+    current_adc_offset: float
+    armature_resistance: float
+    armature_inductance: float
+    motor_constant: float
+    rotor_inertia: float
+    viscous_damping: float
+    gear_ratio: float
+    gearbox_efficiency: float
+    mass: float
+    rolling_coefficient: float
+    mass_factor: float
+    brush_drop_fraction: float
+    battery_voltage: float
+    gravity: float
+    rolling_smoothing_speed: float
+    source: str = "<builtin>"
+
+    def values(self) -> dict[str, float]:
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "source"}
+
+    @property
+    def sha256(self) -> str:
+        """Hash of the values alone (not of the file's layout or notes): gain tables and run
+        records name the parameter set by it."""
+        canonical = json.dumps(self.values(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(canonical.encode()).hexdigest()
+
+    # Quantities derived once, named as in the paper.
+    @property
+    def reflected_inertia(self) -> float:
+        """The inertial term of eq 4 (Theta*m*a of eq 3) seen by one motor, as an inertia:
+        Theta*m*r^2 / (2*eta*N^2). N is the gear ratio (motor/wheel), the paper's 1/i_gb."""
+        return (self.mass_factor * self.mass * self.wheel_radius**2
+                / (2.0 * self.gearbox_efficiency * self.gear_ratio**2))
+
+    @property
+    def load_torque_scale(self) -> float:
+        """G*r_d*i_gb/(2*eta_m) of eq 4: motor-side torque per unit of (f cos a + sin a)."""
+        return (self.mass * self.gravity * self.wheel_radius
+                / (2.0 * self.gearbox_efficiency * self.gear_ratio))
+
+    @property
+    def meters_per_motor_radian(self) -> float:
+        return self.wheel_radius / self.gear_ratio
+
+
+# Per key: (kind, check, what the check means). Kind int rejects 3.5 where a count is meant.
+_POSITIVE = (lambda v: v > 0, "must be > 0")
+_NONNEG = (lambda v: v >= 0, "must be >= 0")
+_FRACTION = (lambda v: 0 < v <= 1, "must be in (0, 1]")
+_SMALL_FRACTION = (lambda v: 0 <= v < 1, "must be in [0, 1)")
+_RULES = {
+    "wheel_radius": (float, *_POSITIVE),
+    "track_width": (float, *_POSITIVE),
+    "encoder_counts_per_rev": (int, *_POSITIVE),
+    "encoder_modulus": (int, lambda v: v >= 256 and v & (v - 1) == 0, "must be a power of two >= 256"),
+    "current_adc_counts_per_amp": (float, *_POSITIVE),
+    "current_adc_full_scale": (int, *_POSITIVE),
+    "current_adc_noise": (float, *_NONNEG),
+    "current_adc_offset": (float, *_NONNEG),
+    "armature_resistance": (float, *_POSITIVE),
+    "armature_inductance": (float, *_POSITIVE),
+    "motor_constant": (float, *_POSITIVE),
+    "rotor_inertia": (float, *_POSITIVE),
+    "viscous_damping": (float, *_NONNEG),
+    "gear_ratio": (float, *_POSITIVE),
+    "gearbox_efficiency": (float, *_FRACTION),
+    "mass": (float, *_POSITIVE),
+    "rolling_coefficient": (float, lambda v: 0 <= v < 1, "must be in [0, 1)"),
+    "mass_factor": (float, lambda v: v >= 1, "must be >= 1 (rotating masses add inertia)"),
+    "brush_drop_fraction": (float, *_SMALL_FRACTION),
+    "battery_voltage": (float, *_POSITIVE),
+    "gravity": (float, *_POSITIVE),
+    "rolling_smoothing_speed": (float, *_POSITIVE),
+}
+
+
+def parse_params(doc: object, source: str = "<memory>") -> RobotParams:
+    if not isinstance(doc, dict):
+        raise ParamsError(f"{source}: expected a JSON object of parameters")
+    keys = {k for k in doc if not k.startswith("_")}
+    unknown = sorted(keys - _RULES.keys())
+    if unknown:
+        raise ParamsError(f"{source}: unknown parameter {unknown[0]!r}")
+    missing = [k for k in _RULES if k not in keys]
+    if missing:
+        raise ParamsError(f"{source}: missing parameter {missing[0]!r}")
+    values = {}
+    for key, (kind, check, meaning) in _RULES.items():
+        entry = doc[key]
+        if not isinstance(entry, dict) or "value" not in entry:
+            raise ParamsError(f"{source}: parameter {key!r} must be an object with 'value', 'unit' and 'provenance'")
+        for field in ("unit", "provenance"):
+            if not isinstance(entry.get(field), str):
+                raise ParamsError(f"{source}: parameter {key!r} has no {field!r}")
+        if entry["provenance"] not in PROVENANCES:
+            raise ParamsError(f"{source}: parameter {key!r}: provenance must be one of {', '.join(PROVENANCES)}")
+        value = entry["value"]
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ParamsError(f"{source}: parameter {key!r} must be a number, got {value!r}")
+        if kind is int and value != int(value):
+            raise ParamsError(f"{source}: parameter {key!r} must be a whole number, got {value!r}")
+        if not math.isfinite(value) or not check(value):
+            raise ParamsError(f"{source}: parameter {key!r} = {value!r} {meaning}")
+        values[key] = kind(value)
+    return RobotParams(**values, source=source)
+
+
+def load_params(path: str | Path | None = None) -> RobotParams:
+    """Load a parameter file; None loads the built-in X80 set."""
+    if path is None:
+        text = resources.files("plant_emulator").joinpath("data/x80.json").read_text()
+        return parse_params(json.loads(text), source="x80.json (built in)")
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ParamsError(f"cannot read parameter file {path}: {exc.strerror}") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ParamsError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    return parse_params(doc, source=str(path))

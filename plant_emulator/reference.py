@@ -1,0 +1,31 @@
+"""Variable-step reference integration of the drive, mirroring the paper's solver (ode45 with
+rtol 1e-3, here scipy's RK45). It evaluates the slope and friction continuously, not held, and
+serves to check the fixed-step `Plant`."""
+from __future__ import annotations
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from .model import N_STATES, Q_L, Q_R, S, DriveModel
+
+
+def integrate_reference(model: DriveModel, voltages, ts: float, s0: float = 0.0,
+                        rtol: float = 1e-3, atol: float = 1e-6) -> dict:
+    """Integrate from rest at s0 through a sequence of applied (already clamped) voltage pairs,
+    each held for ts. Returns distance per sample and the electrical energy."""
+    volts = np.asarray(voltages, dtype=float)
+    x = np.zeros(N_STATES)
+    x[S] = s0
+    s = np.empty(len(volts) + 1)
+    s[0] = s0
+    energy = 0.0
+    for k, (vl, vr) in enumerate(volts):
+        x[Q_L] = x[Q_R] = 0.0
+        sol = solve_ivp(lambda _t, y: model.derivatives(y, vl, vr), (0.0, ts), x,
+                        method="RK45", rtol=rtol, atol=atol)
+        if not sol.success:
+            raise RuntimeError(f"reference solver failed at step {k}: {sol.message}")
+        x = sol.y[:, -1]
+        energy += vl * x[Q_L] + vr * x[Q_R]
+        s[k + 1] = x[S]
+    return {"s": s, "energy_j": energy}

@@ -1,0 +1,113 @@
+"""Terrain along the robot's straight path: a list of segments (length along the ground, slope).
+
+Distance s is measured along the ground from the start of the first segment. Before the start the
+first slope continues, past the end the last one does, so a robot that rolls back or drives on
+still has ground under it.
+"""
+from __future__ import annotations
+
+import bisect
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+
+class TerrainError(ValueError):
+    """A terrain description that cannot be used; the message names what is wrong."""
+
+
+@dataclass(frozen=True)
+class Terrain:
+    name: str
+    lengths_m: tuple[float, ...]
+    slopes_deg: tuple[float, ...]
+
+    def __post_init__(self):
+        if not self.lengths_m:
+            raise TerrainError(f"terrain {self.name!r}: no segments")
+        if len(self.lengths_m) != len(self.slopes_deg):
+            raise TerrainError(f"terrain {self.name!r}: lengths and slopes differ in number")
+        for i, (length, slope) in enumerate(zip(self.lengths_m, self.slopes_deg)):
+            if not (math.isfinite(length) and length > 0):
+                raise TerrainError(f"terrain {self.name!r}: segment {i} length {length!r} must be > 0 m")
+            if not (math.isfinite(slope) and abs(slope) < 90):
+                raise TerrainError(f"terrain {self.name!r}: segment {i} slope {slope!r} must be within (-90, 90) deg")
+        starts = [0.0]
+        for length in self.lengths_m:
+            starts.append(starts[-1] + length)
+        heights = [0.0]
+        for length, slope in zip(self.lengths_m, self.slopes_deg):
+            heights.append(heights[-1] + length * math.sin(math.radians(slope)))
+        object.__setattr__(self, "_starts", tuple(starts))
+        object.__setattr__(self, "_heights", tuple(heights))
+        object.__setattr__(self, "_slopes_rad", tuple(math.radians(a) for a in self.slopes_deg))
+
+    @property
+    def length_m(self) -> float:
+        return self._starts[-1]
+
+    @property
+    def boundaries_m(self) -> tuple[float, ...]:
+        """Distances where the slope changes (the inner segment boundaries)."""
+        return self._starts[1:-1]
+
+    def segment_index(self, s: float) -> int:
+        return min(max(bisect.bisect_right(self._starts, s) - 1, 0), len(self.lengths_m) - 1)
+
+    def slope_rad(self, s: float) -> float:
+        return self._slopes_rad[self.segment_index(s)]
+
+    def slope_deg(self, s: float) -> float:
+        return self.slopes_deg[self.segment_index(s)]
+
+    def height_m(self, s: float) -> float:
+        i = self.segment_index(s)
+        return self._heights[i] + (s - self._starts[i]) * math.sin(self._slopes_rad[i])
+
+    def to_dict(self) -> dict:
+        return {"name": self.name,
+                "segments": [{"length_m": l, "slope_deg": a} for l, a in zip(self.lengths_m, self.slopes_deg)]}
+
+
+# The paper's ditch (section III): 1.2 m level, 1.5 m downhill at -47 deg, 1.1 m uphill at +13 deg,
+# 0.5 m level.
+DITCH = Terrain("ditch", (1.2, 1.5, 1.1, 0.5), (0.0, -47.0, 13.0, 0.0))
+BUILTIN = {"ditch": DITCH}
+
+
+def parse_terrain(doc: object, source: str = "<memory>") -> Terrain:
+    if not isinstance(doc, dict) or not isinstance(doc.get("segments"), list):
+        raise TerrainError(f"{source}: expected an object with a 'segments' list")
+    if not doc["segments"]:
+        raise TerrainError(f"{source}: 'segments' is empty")
+    lengths, slopes = [], []
+    for i, seg in enumerate(doc["segments"]):
+        if not isinstance(seg, dict) or set(seg) != {"length_m", "slope_deg"}:
+            raise TerrainError(f"{source}: segment {i} must be an object with exactly 'length_m' and 'slope_deg'")
+        for key in ("length_m", "slope_deg"):
+            if isinstance(seg[key], bool) or not isinstance(seg[key], (int, float)):
+                raise TerrainError(f"{source}: segment {i} {key} must be a number, got {seg[key]!r}")
+        lengths.append(float(seg["length_m"]))
+        slopes.append(float(seg["slope_deg"]))
+    name = doc.get("name", Path(source).stem)
+    try:
+        return Terrain(str(name), tuple(lengths), tuple(slopes))
+    except TerrainError as exc:
+        raise TerrainError(f"{source}: {exc}") from None
+
+
+def load_terrain(spec: str) -> Terrain:
+    """A built-in terrain by name ('ditch') or a JSON terrain file by path."""
+    if spec in BUILTIN:
+        return BUILTIN[spec]
+    path = Path(spec)
+    if not path.exists():
+        raise TerrainError(f"unknown terrain {spec!r}: not a built-in ({', '.join(BUILTIN)}) and no such file")
+    try:
+        doc = json.loads(path.read_text())
+    except OSError as exc:
+        raise TerrainError(f"cannot read terrain file {path}: {exc.strerror}") from None
+    except json.JSONDecodeError as exc:
+        raise TerrainError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    return parse_terrain(doc, source=str(path))
