@@ -41,7 +41,7 @@ class OpenLoop:
     def __init__(self, config: FirmwareConfig):
         self.u_q = to_q(max(-config.voltage_limit, min(config.voltage_limit, config.open_loop_voltage)))
 
-    def update(self, motor: int, speed_q: int, current_q: int) -> int:
+    def update(self, motor: int, speed_q: int, current_q: int, distance_counts: int) -> int:
         return self.u_q
 
 
@@ -55,10 +55,13 @@ class PidSpeed:
         self.loops = tuple(PidQ16(config.pid_kp, config.pid_ki, config.pid_kd, config.ts, -lim, lim)
                            for _ in range(2))
 
-    def update(self, motor: int, speed_q: int, current_q: int) -> int:
+    def update(self, motor: int, speed_q: int, current_q: int, distance_counts: int) -> int:
         return self.loops[motor].update(self.ref_q, speed_q)
 
 
+# Controller classes: built from a FirmwareConfig, each has a class attribute `mode` and
+# `update(motor, speed_q, current_q, distance_counts) -> setpoint_q` (speed Q16 wheel rad/s,
+# current Q16 A, distance in encoder counts along the path, setpoint Q16 V or A by `mode`).
 CONTROLLERS = {"open-loop": OpenLoop, "pid": PidSpeed}
 
 
@@ -82,6 +85,9 @@ class FirmwareCore:
         for m in (0, 1):
             self.speed_q[m] = self.odometry[m].update(counts[m])
             self.current_q[m] = adc[m] * self.amps_per_count_q
-            u = self.controller.update(m, self.speed_q[m], self.current_q[m])
+        # Distance along the path: the mean of both wheels, in encoder counts.
+        distance = (self.odometry[0].total + self.odometry[1].total) // 2
+        for m in (0, 1):
+            u = self.controller.update(m, self.speed_q[m], self.current_q[m], distance)
             self.command_q[m] = clamp(u, -self.limit_q, self.limit_q)
         return self.command_q
