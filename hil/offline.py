@@ -5,13 +5,13 @@ advances one period with them. A bus run does the same with CAN frames in betwee
 """
 from __future__ import annotations
 
-import math
 import time
 
 from firmware.core import MODE_VOLTAGE, FirmwareCore
 from firmware.fixedpoint import from_q
 from plant_emulator.driver import VoltageDriver
-from plant_emulator.model import OMEGA, S, Plant
+from plant_emulator.model import S, Plant
+from plant_emulator.observe import Sample, sample
 from plant_emulator.sensors import Sensors
 
 from .record import RunRecord
@@ -38,34 +38,24 @@ def run_meta(sc: Scenario) -> dict:
     }
 
 
-def record_sample(rec: RunRecord, k: int, plant: Plant) -> None:
-    """Fill row k from the plant after it advanced through period k."""
-    x, model, p = plant.x, plant.model, plant.params
-    # sampled quantities were stored before the step; here the period means
-    for mtr in (0, 1):
-        va, ia = plant.applied[mtr], plant.mean_current[mtr]
-        rec.motor["v_a"][k, mtr] = va
-        rec.motor["i_a"][k, mtr] = ia
-        rec.motor["p_in"][k, mtr] = va * ia
-        rec.motor["t_em"][k, mtr] = p.motor_constant * ia
-        rec.saturated[k, mtr] = abs(va) >= rec.meta["voltage_limit_v"] - 1e-9
-
-
-def record_state(rec: RunRecord, k: int, plant: Plant) -> None:
-    """Sampled quantities at the start of period k."""
-    x, model, p = plant.x, plant.model, plant.params
-    domega, t_mech = model.load_terms(x, 0.0, 0.0)   # voltages do not enter domega/dt directly
-    v = plant.speed
-    rec.shared["t"][k] = plant.t
-    rec.shared["s"][k] = x[S]
-    rec.shared["v"][k] = v
-    rec.shared["alpha_deg"][k] = plant.terrain.slope_deg(x[S])
-    rec.shared["xi"][k] = domega * model.m_per_rad / p.gravity
-    for mtr in (0, 1):
-        rec.motor["omega"][k, mtr] = x[OMEGA]
-        rec.motor["e_a"][k, mtr] = p.motor_constant * x[OMEGA]
-        rec.motor["t_mech"][k, mtr] = t_mech
-        rec.motor["p_out"][k, mtr] = t_mech * x[OMEGA]
+def record_row(rec: RunRecord, k: int, smp: Sample, plant: Plant) -> None:
+    """Row k: the sample taken at the start of period k and the plant's means over it."""
+    ka = plant.params.motor_constant
+    sh, mo = rec.shared, rec.motor
+    sh["t"][k], sh["s"][k], sh["v"][k] = smp.t, smp.s, smp.v
+    sh["alpha_deg"][k], sh["xi"][k] = smp.alpha_deg, smp.xi
+    limit = rec.meta["voltage_limit_v"] - 1e-9
+    for m in (0, 1):
+        va, ia = plant.applied[m], plant.mean_current[m]
+        mo["omega"][k, m] = smp.omega
+        mo["e_a"][k, m] = ka * smp.omega
+        mo["t_mech"][k, m] = smp.t_mech
+        mo["p_out"][k, m] = smp.t_mech * smp.omega
+        mo["v_a"][k, m] = va
+        mo["i_a"][k, m] = ia
+        mo["p_in"][k, m] = va * ia
+        mo["t_em"][k, m] = ka * ia
+        rec.saturated[k, m] = abs(va) >= limit
 
 
 def run_offline(sc: Scenario, progress=None) -> RunRecord:
@@ -76,13 +66,13 @@ def run_offline(sc: Scenario, progress=None) -> RunRecord:
     rec = RunRecord(sc.n_steps, run_meta(sc))
     clock = time.perf_counter_ns
     for k in range(sc.n_steps):
-        record_state(rec, k, plant)
+        smp = sample(plant)
         counts, adc = sensors.read(plant.x[S], plant.mean_current)
         t0 = clock()
         cmd = fw.step(counts, adc)
         rec.step_time_ns[k] = clock() - t0
         driver.step(from_q(cmd[0]), from_q(cmd[1]))
-        record_sample(rec, k, plant)
+        record_row(rec, k, smp, plant)
         if progress is not None:
             progress(k + 1, sc.n_steps)
     rec.meta["final_s_m"] = plant.x[S]

@@ -70,6 +70,7 @@ class RunRecord:
             "peak_power_w": float(p_total.max()),
             "speed_rms_error_mps": float(np.sqrt(np.mean((v - m["speed_ref_mps"]) ** 2))),
             "peak_current_a": float(np.abs(self.motor["i_a"]).max()),
+            "max_abs_v_a": float(np.abs(self.motor["v_a"]).max()),
             "voltage_saturated_fraction": float(self.saturated.mean()),
             "step_time_us_median": float(np.median(self.step_time_ns) / 1000.0),
         }
@@ -110,10 +111,11 @@ def write_outputs(out_dir: str | Path, files: dict[str, callable]) -> None:
         raise OSError(f"cannot write to {out}: permission denied")
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=parent))
     try:
-        for name, writer in files.items():
+        for name, writer in files.items():   # names may hold sub-folders: "pid/run.json"
+            (tmp / name).parent.mkdir(parents=True, exist_ok=True)
             writer(tmp / name)
-        out.mkdir(exist_ok=True)
         for name in files:
+            (out / name).parent.mkdir(parents=True, exist_ok=True)
             os.replace(tmp / name, out / name)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

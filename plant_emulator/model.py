@@ -70,12 +70,13 @@ class DriveModel:
         d = self.road_torque(x[S], x[OMEGA] * self.m_per_rad)
         return self.a @ np.asarray(x, dtype=float) + self.b @ np.array([v_left, v_right, d])
 
-    def load_terms(self, x, v_left: float, v_right: float) -> tuple[float, float]:
-        """(domega/dt, T_mech per motor incl. the inertial term of eq 4) at state x."""
-        domega = float(self.derivatives(x, v_left, v_right)[OMEGA])
-        t_mech = (self.params.reflected_inertia * domega
-                  + self.road_torque(x[S], x[OMEGA] * self.m_per_rad))
-        return domega, t_mech
+    def load_terms(self, x) -> tuple[float, float]:
+        """(domega/dt, T_mech per motor incl. the inertial term of eq 4) at state x. The voltages
+        do not enter domega/dt, only the currents do."""
+        p = self.params
+        d = self.road_torque(x[S], x[OMEGA] * self.m_per_rad)
+        domega = (p.motor_constant * 0.5 * (x[I_L] + x[I_R]) - p.viscous_damping * x[OMEGA] - d) / self.j_eff
+        return domega, p.reflected_inertia * domega + d
 
     def zoh(self, h: float) -> tuple[tuple[float, ...], ...]:
         """Exact discretisation over h with inputs held: rows (one per state) of coefficients on

@@ -1,0 +1,42 @@
+"""The `x80hil` command. Each subcommand lives in the module that does the work and registers
+itself here through `add_parser(subparsers)`; errors the user can fix print one line and exit 2."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from . import commands
+
+COMMAND_MODULES = [commands]
+
+
+class UserError(Exception):
+    """Bad input: printed as one line, exit status 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="x80hil",
+        description="Hardware-in-the-loop emulation of the Dr Robot X80 drive: offline and CAN bus "
+                    "runs of open-loop, PID and predictive controllers across terrain, gain-table "
+                    "generation and deployment.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for module in COMMAND_MODULES:
+        module.add_parsers(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args) or 0
+    except KeyboardInterrupt:
+        print("x80hil: interrupted", file=sys.stderr)
+        return 130
+    except (UserError, ValueError, OSError) as exc:
+        print(f"x80hil {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
