@@ -7,7 +7,7 @@ from functools import partial
 from pathlib import Path
 
 from firmware.core import CONTROLLERS
-from plant_emulator.params import ParamsError
+from plant_emulator.params import ParamsError, parse_overrides
 from plant_emulator.terrain import TerrainError
 
 from . import compare as cmp
@@ -20,6 +20,8 @@ from .scenario import DEFAULT_DURATION, DEFAULT_SPEED_REF, make_scenario
 def add_scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--terrain", default="ditch", help="built-in terrain name (ditch) or a JSON terrain file")
     p.add_argument("--params", default=None, help="robot parameter file (default: the built-in X80 set)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one robot parameter, e.g. --set mass=4.0 (repeatable)")
     p.add_argument("--seed", type=int, default=0, help="seed of every random source (default 0)")
     p.add_argument("--duration", type=float, default=None, help=f"seconds to run (default {DEFAULT_DURATION:g})")
     p.add_argument("--speed-ref", type=float, default=None,
@@ -48,7 +50,8 @@ def scenario_from_args(args, controller: str, **extra):
     if controller not in CONTROLLERS:
         raise ValueError(f"unknown controller {controller!r}; choose from {', '.join(CONTROLLERS)}")
     try:
-        return make_scenario(controller, terrain=args.terrain, params=args.params, seed=args.seed,
+        return make_scenario(controller, terrain=args.terrain, params=args.params,
+                             overrides=parse_overrides(args.set), seed=args.seed,
                              duration=args.duration, speed_ref=args.speed_ref, **extra)
     except (ParamsError, TerrainError) as exc:
         raise ValueError(str(exc)) from None

@@ -45,9 +45,11 @@ class Scenario:
             open_loop_voltage=self.open_loop_voltage)
 
 
-def make_scenario(controller: str, terrain: str = "ditch", params: str | None = None, **kw) -> Scenario:
-    """Build a scenario from command-line style names: terrain name or file, parameter file."""
+def make_scenario(controller: str, terrain: str = "ditch", params: str | None = None,
+                  overrides: dict[str, float] | None = None, **kw) -> Scenario:
+    """Build a scenario from command-line style names: terrain name or file, parameter file and
+    parameter overrides."""
     if kw.get("duration") is not None and kw["duration"] <= 0:
         raise ValueError(f"duration must be > 0 s, got {kw['duration']}")
     kw = {k: v for k, v in kw.items() if v is not None}
-    return Scenario(controller=controller, terrain=load_terrain(terrain), params=load_params(params), **kw)
+    return Scenario(controller=controller, terrain=load_terrain(terrain), params=load_params(params, overrides), **kw)

@@ -58,13 +58,22 @@ class DriveModel:
         a[S, OMEGA] = self.m_per_rad
         a[Q_L, I_L] = a[Q_R, I_R] = 1.0
         self.a, self.b = a, b
+        # Per segment: its span (the first and last extend without end), and the load torque's
+        # slope and rolling parts; the segment of the last call is tried first.
+        bounds = [-math.inf, *terrain.boundaries_m, math.inf]
+        self._spans = tuple(zip(bounds[:-1], bounds[1:]))
+        k = p.load_torque_scale
+        self._gravity = tuple(k * math.sin(math.radians(a)) for a in terrain.slopes_deg)
+        self._rolling = tuple(k * p.rolling_coefficient * math.cos(math.radians(a)) for a in terrain.slopes_deg)
+        self._seg = 0
 
     def road_torque(self, s: float, v: float) -> float:
         """Load torque on each motor (N*m) without the inertial term: slope and rolling resistance."""
-        p = self.params
-        alpha = self.terrain.slope_rad(s)
-        rolling = p.rolling_coefficient * math.cos(alpha) * math.tanh(v / p.rolling_smoothing_speed)
-        return p.load_torque_scale * (rolling + math.sin(alpha))
+        i = self._seg
+        lo, hi = self._spans[i]
+        if not lo <= s < hi:
+            i = self._seg = self.terrain.segment_index(s)
+        return self._rolling[i] * math.tanh(v / self.params.rolling_smoothing_speed) + self._gravity[i]
 
     def derivatives(self, x, v_left: float, v_right: float) -> np.ndarray:
         d = self.road_torque(x[S], x[OMEGA] * self.m_per_rad)

@@ -137,18 +137,41 @@ def parse_params(doc: object, source: str = "<memory>") -> RobotParams:
     return RobotParams(**values, source=source)
 
 
-def load_params(path: str | Path | None = None) -> RobotParams:
-    """Load a parameter file; None loads the built-in X80 set."""
+def parse_overrides(assignments: list[str]) -> dict[str, float]:
+    """'key=value' strings (as given to --set) to a mapping; the values are checked on loading."""
+    out = {}
+    for a in assignments:
+        key, sep, value = a.partition("=")
+        if not sep or not key:
+            raise ParamsError(f"--set {a!r}: expected KEY=VALUE")
+        try:
+            out[key.strip()] = float(value)
+        except ValueError:
+            raise ParamsError(f"--set {a!r}: {value!r} is not a number") from None
+    return out
+
+
+def load_params(path: str | Path | None = None, overrides: dict[str, float] | None = None) -> RobotParams:
+    """Load a parameter file (None: the built-in X80 set), then replace the values named in
+    `overrides`; the result is checked as a whole, like a file."""
     if path is None:
+        source = "x80.json (built in)"
         text = resources.files("plant_emulator").joinpath("data/x80.json").read_text()
-        return parse_params(json.loads(text), source="x80.json (built in)")
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ParamsError(f"cannot read parameter file {path}: {exc.strerror}") from None
+    else:
+        source = str(path)
+        try:
+            text = Path(path).read_text()
+        except OSError as exc:
+            raise ParamsError(f"cannot read parameter file {path}: {exc.strerror}") from None
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise ParamsError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    return parse_params(doc, source=str(path))
+        raise ParamsError(f"{source}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    for key, value in (overrides or {}).items():
+        if key not in _RULES:
+            raise ParamsError(f"--set: unknown parameter {key!r}")
+        if isinstance(doc, dict) and isinstance(doc.get(key), dict):
+            doc[key] = {**doc[key], "value": value, "provenance": "assumed", "note": "set on the command line"}
+    if overrides:
+        source += " with " + ", ".join(f"{k}={v:g}" for k, v in overrides.items())
+    return parse_params(doc, source=source)

@@ -19,6 +19,7 @@ class Sensors:
         self.p = params
         self.counts_per_rad = params.encoder_counts_per_rev / (2.0 * math.pi)
         self.rng = np.random.default_rng(seed)
+        self._noise = []          # unit normals drawn in blocks (one draw per step is slow)
 
     def encoder(self, s: float) -> int:
         theta = s / self.p.wheel_radius
@@ -26,10 +27,12 @@ class Sensors:
 
     def current_adc(self, currents: tuple[float, float]) -> tuple[int, int]:
         p = self.p
-        noise = self.rng.standard_normal(2) * p.current_adc_noise
+        if len(self._noise) < 2:
+            self._noise = self.rng.standard_normal(1024).tolist()[::-1]
         out = []
-        for i, n in zip(currents, noise):
-            ad = round(abs(i) * p.current_adc_counts_per_amp + p.current_adc_offset + float(n))
+        for i in currents:
+            ad = round(abs(i) * p.current_adc_counts_per_amp + p.current_adc_offset
+                       + self._noise.pop() * p.current_adc_noise)
             out.append(min(max(ad, 0), p.current_adc_full_scale))
         return out[0], out[1]
 
