@@ -32,6 +32,13 @@ class FirmwareConfig:
     pid_kp: float = 10.0          # V per wheel rad/s
     pid_ki: float = 0.7           # V per wheel rad
     pid_kd: float = 0.01          # V*s per wheel rad/s
+    # DMC (firmware/dmc.py): the checked gain-table document (tools/gains.py) and the terrain map
+    # as data: inner segment boundaries in encoder counts along the path, road torque per motor
+    # per segment (N*m, v > 0); preview speed in m/s (None: speed_ref).
+    gain_table: dict | None = None
+    terrain_ends_counts: tuple = ()
+    terrain_torque: tuple = ()
+    dmc_preview_speed: float | None = None
 
 
 class OpenLoop:
@@ -64,13 +71,21 @@ class PidSpeed:
 # current Q16 A, distance in encoder counts along the path, setpoint Q16 V or A by `mode`).
 CONTROLLERS = {"open-loop": OpenLoop, "pid": PidSpeed}
 
+from .dmc import DmcCurrent, DmcVoltage  # noqa: E402  (dmc does not import core)
+
+CONTROLLERS.update({"dmc-voltage": DmcVoltage, "dmc-current": DmcCurrent})
+
 
 class FirmwareCore:
-    def __init__(self, config: FirmwareConfig, controller: str):
-        if controller not in CONTROLLERS:
-            raise ValueError(f"unknown controller {controller!r}; choose from {', '.join(CONTROLLERS)}")
+    def __init__(self, config: FirmwareConfig, controller):
+        """controller: a name in CONTROLLERS, or an object with `mode` and `update` (e.g. a
+        host-side controller such as tools/mpc_qp.py)."""
+        if isinstance(controller, str):
+            if controller not in CONTROLLERS:
+                raise ValueError(f"unknown controller {controller!r}; choose from {', '.join(CONTROLLERS)}")
+            controller = CONTROLLERS[controller](config)
         self.config = config
-        self.controller = CONTROLLERS[controller](config)
+        self.controller = controller
         self.mode = self.controller.mode
         self.odometry = tuple(EncoderOdometry(config.counts_per_rev, config.encoder_modulus, config.ts)
                               for _ in range(2))

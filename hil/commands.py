@@ -11,10 +11,20 @@ from plant_emulator.params import ParamsError, parse_overrides
 from plant_emulator.terrain import TerrainError
 
 from . import compare as cmp
-from .figures import plot_overlay, plot_run
 from .offline import run_offline
 from .record import RunRecord, write_json, write_outputs
 from .scenario import DEFAULT_DURATION, DEFAULT_SPEED_REF, make_scenario
+
+
+def plot_run(rec, path) -> None:
+    """matplotlib loads only when a figure is drawn: `x80hil gains` starts without it."""
+    from .figures import plot_run as draw   # noqa: PLC0415
+    draw(rec, path)
+
+
+def plot_overlay(records, path) -> None:
+    from .figures import plot_overlay as draw   # noqa: PLC0415
+    draw(records, path)
 
 
 def add_scenario_args(p: argparse.ArgumentParser) -> None:
@@ -52,7 +62,8 @@ def scenario_from_args(args, controller: str, **extra):
     try:
         return make_scenario(controller, terrain=args.terrain, params=args.params,
                              overrides=parse_overrides(args.set), seed=args.seed,
-                             duration=args.duration, speed_ref=args.speed_ref, **extra)
+                             **{"duration": args.duration, "speed_ref": args.speed_ref,
+                                **extra})   # a compare entry's own options win (named tunings)
     except (ParamsError, TerrainError) as exc:
         raise ValueError(str(exc)) from None
 

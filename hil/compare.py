@@ -26,6 +26,26 @@ ENTRIES = [
     CompareEntry("pid", "pid", paper="pid"),
 ]
 
+# The predictive controllers (issue 3): the paper's settings (Np = Nc = 400, Ts = 0.02 s, weights
+# 1 / 0.1 / 0.1, |V_a| <= 4.3 V, speed setpoint as PID's), mpc-qp as the constrained yardstick
+# of the voltage law, and one named tuning of each kind that crosses with the least energy found:
+# a speed setpoint of 0.85 m/s, just above the 0.84 m/s the robot reaches on the downhill at
+# 4.3 V, so the controllers never brake the downhill's momentum away. A search over setpoint and
+# weights: energy falls with the setpoint (0.35 m/s 46 J, 0.6 no crossing, 0.7 17 J, 0.8 13 J,
+# >= 0.84 12.1 J); lower speed or higher current weights never helped (0.8 m/s: 13.1 J at speed
+# weight 0.1, 16.2 J at 0.001), and above 0.84 m/s the law is saturated, so weights do not matter.
+MOMENTUM = {"speed_ref": 0.85}
+ENTRIES += [
+    CompareEntry("dmc-voltage", "dmc-voltage", paper="dmc-voltage"),
+    CompareEntry("dmc-current", "dmc-current", paper="dmc-current"),
+    CompareEntry("mpc-qp", "mpc-qp", paper="dmc-voltage"),
+    CompareEntry("dmc-voltage-momentum", "dmc-voltage", dict(MOMENTUM)),
+    # the current law bounds I by the voltage it needs at the estimated speed: a slower bias
+    # filter (less encoder noise in that speed) lets it sit at 4.3 V more closely (12.4 J, not 12.7)
+    CompareEntry("dmc-current-momentum", "dmc-current", dict(MOMENTUM, controller_options={"bias_filter": 0.05})),
+    CompareEntry("mpc-qp-momentum", "mpc-qp", dict(MOMENTUM)),
+]
+
 
 def table_rows(results: dict[str, dict], entries) -> list[dict]:
     pid = results.get("pid")

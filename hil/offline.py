@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import time
 
-from firmware.core import MODE_VOLTAGE, FirmwareCore
+from firmware.core import MODE_CURRENT, MODE_VOLTAGE, FirmwareCore
 from firmware.fixedpoint import from_q
-from plant_emulator.driver import VoltageDriver
+from plant_emulator.driver import CurrentDriver, VoltageDriver
 from plant_emulator.model import S, Plant
 from plant_emulator.observe import Sample, sample
 from plant_emulator.sensors import Sensors
@@ -18,9 +18,12 @@ from .record import RunRecord
 from .scenario import Scenario
 
 
-def make_driver(mode: int, plant: Plant):
+def make_driver(mode: int, plant: Plant, voltage_limit: float | None = None):
+    """voltage_limit bounds a current-commanded driver's inner loop (None: the battery)."""
     if mode == MODE_VOLTAGE:
         return VoltageDriver(plant)
+    if mode == MODE_CURRENT:
+        return CurrentDriver(plant, plant.v_limit if voltage_limit is None else voltage_limit)
     raise ValueError(f"no motor driver for firmware mode {mode}")
 
 
@@ -40,13 +43,18 @@ def run_meta(sc: Scenario) -> dict:
 
 def record_row(rec: RunRecord, k: int, smp: Sample, plant: Plant) -> None:
     """Row k: the sample taken at the start of period k and the plant's means over it."""
-    ka = plant.params.motor_constant
+    fill_row(rec, k, smp, plant.applied, plant.mean_current, plant.params.motor_constant)
+
+
+def fill_row(rec: RunRecord, k: int, smp: Sample, applied, mean_current, ka: float) -> None:
+    """Row k from a sample and the applied voltages and mean currents over period k (a bus run
+    calls this with the values of the plant's truth frames)."""
     sh, mo = rec.shared, rec.motor
     sh["t"][k], sh["s"][k], sh["v"][k] = smp.t, smp.s, smp.v
     sh["alpha_deg"][k], sh["xi"][k] = smp.alpha_deg, smp.xi
     limit = rec.meta["voltage_limit_v"] - 1e-9
     for m in (0, 1):
-        va, ia = plant.applied[m], plant.mean_current[m]
+        va, ia = applied[m], mean_current[m]
         mo["omega"][k, m] = smp.omega
         mo["e_a"][k, m] = ka * smp.omega
         mo["t_mech"][k, m] = smp.t_mech
@@ -62,7 +70,7 @@ def run_offline(sc: Scenario, progress=None) -> RunRecord:
     plant = Plant(sc.params, sc.terrain, sc.ts)
     sensors = Sensors(sc.params, sc.seed)
     fw = FirmwareCore(sc.firmware_config(), sc.controller)
-    driver = make_driver(fw.mode, plant)
+    driver = make_driver(fw.mode, plant, sc.voltage_limit)
     rec = RunRecord(sc.n_steps, run_meta(sc))
     clock = time.perf_counter_ns
     for k in range(sc.n_steps):

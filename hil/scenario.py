@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 from firmware.core import FirmwareConfig
 from plant_emulator.params import RobotParams, load_params
 from plant_emulator.terrain import Terrain, load_terrain
+from tools import mpc_qp  # noqa: F401  (registers the host-side "mpc-qp" controller)
+from tools.gains import firmware_fields
 
 # The paper: a 14 s run sampled at Ts = 20 ms.
 DEFAULT_TS = 0.02
@@ -14,6 +16,9 @@ DEFAULT_DURATION = 14.0
 # 14 s at the paper's PID gains (the level sections at the setpoint, the uphill somewhat slower).
 DEFAULT_SPEED_REF = 0.35
 DEFAULT_OPEN_LOOP_VOLTAGE = 3.0
+# The predictive controllers (gain tables, tools/gains.py) and their voltage range, eq 13.
+PREDICTIVE = ("dmc-voltage", "dmc-current", "mpc-qp")
+PREDICTIVE_VOLTAGE_LIMIT = 4.3
 
 
 @dataclass(frozen=True)
@@ -34,6 +39,8 @@ class Scenario:
 
     @property
     def voltage_limit(self) -> float:
+        if self.controller in PREDICTIVE:
+            return min(PREDICTIVE_VOLTAGE_LIMIT, self.params.battery_voltage)
         return self.params.battery_voltage
 
     def firmware_config(self) -> FirmwareConfig:
@@ -42,7 +49,9 @@ class Scenario:
             ts=self.ts, counts_per_rev=p.encoder_counts_per_rev, encoder_modulus=p.encoder_modulus,
             wheel_radius=p.wheel_radius, adc_counts_per_amp=p.current_adc_counts_per_amp,
             voltage_limit=self.voltage_limit, speed_ref=self.speed_ref,
-            open_loop_voltage=self.open_loop_voltage)
+            open_loop_voltage=self.open_loop_voltage,
+            **(firmware_fields(p, self.terrain, self.controller, self.ts, self.controller_options)
+               if self.controller in PREDICTIVE else {}))
 
 
 def make_scenario(controller: str, terrain: str = "ditch", params: str | None = None,

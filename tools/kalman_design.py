@@ -1,0 +1,458 @@
+"""Offline design of the per-motor steady-state Kalman filter that `firmware/kalman.py` runs.
+
+    python -m tools.kalman_design [--params FILE] [--ts 0.02] [--load-noise 0.1]
+                                  [--speed-noise 0.01] [--out kalman.json]
+
+Builds the discrete model from the plant's own physics constants (RobotParams), the noise
+covariances, the steady-state gain and covariance (scipy.linalg.solve_discrete_are) and the
+fixed-point constants the firmware is flashed with. Prints a summary; with --out writes the
+constants as JSON (floats written with repr, so they round-trip exactly), all or nothing.
+
+The model (one motor; wheel side; see firmware/kalman.py for why this state choice)
+-------------------------------------------------------------------------------------
+Quasi-steady armature current: the electrical time constant La/Ra = 0.45 ms is 1/44 of Ts, so
+within a period I = (g*u - Ka*N*w)/Ra (g = 1 - brush drop fraction) and the current is not a state.
+Continuous dynamics, with J = rotor_inertia + reflected_inertia (motor side) and N the gear ratio:
+
+    dp/dt = C*w                    p: wheel angle in encoder counts, C = counts_per_rev/(2*pi)
+    dw/dt = -a*w + bu*u - bd*d     w: wheel speed (rad/s), u: terminal voltage (V)
+    dd/dt = 0 (+ random walk)      d: load torque as an equivalent armature current, T_load/Ka (A)
+
+    a = (Ka^2/Ra + D)/J,  bu = Ka*g/(Ra*J*N),  bd = Ka/(J*N)
+
+discretised exactly with u held over the period (zero-order hold). The state is augmented with the
+previous period's angle and speed, x_k = [p_k, w_k, d_k, p_{k-1}, w_{k-1}], because the current ADC
+reads the MEAN current over the last period, which is exactly a function of both ends:
+integrating La*dI/dt = g*u - Ra*I - Ka*N*w over the period, with I quasi-steady at both ends,
+
+    I_mean,k = (g/Ra)(1 - tau_e/Ts) u_{k-1} + (g/Ra)(tau_e/Ts) u_{k-2}
+               - Ka*N/(Ra*C*Ts) (p_k - p_{k-1}) + Ka*N*tau_e/(Ra*Ts) (w_k - w_{k-1})
+
+(tau_e = La/Ra). The tau_e/Ts terms are the inductive part: 2.3 % of a voltage step, which with a
+PID on raw encoder speed (voltage steps of volts) leaves an RMS model error six times the ADC
+noise (0.024 A against 0.0041 A; with them, 0.0001 A), so they are kept.
+Measurements z_k = [p_k + v_p, I_mean,k + v_I]: the counter is floor(p), so the firmware feeds
+count + 0.5 and v_p is the quantisation error, variance 1/12 count^2; v_I is the ADC noise and its
+rounding, (sigma_adc^2 + 1/12)/728^2 A^2. Process noise (Van Loan discretisation of white noise):
+on w (unmodelled torques, e.g. the other motor through the rigid chassis) and on d (the road load
+changes by steps at slope boundaries: 1.4 A equivalent from level to the -47 deg downhill).
+
+The ADC reads |I|; the filter chooses its sign every period. With y_s = [e_p, s|z| - I_pred] the
+innovation under sign s and S its steady-state covariance, y_+' S^-1 y_+ < y_-' S^-1 y_- exactly
+when I_pred + lam*e_p > 0, lam = S12/S11: the maximum-likelihood sign is that of the current
+predicted after the encoder update. That rule trusts the steady-state prior, which is too
+confident at a load step: when the robot tips into the downhill the current crosses zero within a
+period or two, a filter that takes the wrong branch there locks onto the mirror solution (the
+wrong sign, a speed off by 2|I|*Ra/(Ka*N), self-consistent with the next |z|): in the design
+runs a prior-only sign rule stayed there for the rest of the run, speed off by 4 rad/s.
+So the encoder overrules the prior where it can tell: the current implied by the counter alone,
+I_enc = I_pred - cp*e_p (the position increment from the filter's p_{k-1} to count + 0.5, as a
+back-emf), decides the sign when |I_enc| > sign_sigmas standard deviations of its error, or when
+the counter innovation |e_p| exceeds sign_sigmas*sqrt(S11) (the model broke: the prior is not to
+be trusted). Otherwise, near zero current, the ML rule decides, and a wrong sign costs at most
+2|I|, below the threshold.
+
+Fixed-point constants (what `firmware.kalman.KalmanQ16` takes)
+--------------------------------------------------------------
+States and signals are Q16.16 in int32 (firmware/fixedpoint.py): p and p_prev in counts relative
+to the last raw count (re-based every period, so |p| stays within a few counts however far the
+robot drives), w and w_prev in wheel rad/s, d and currents in A, u in V. Model and gain
+coefficients are Q8.24 in int32 (resolution 6e-8, |value| < 128). Every accumulation is a sum of
+products coefficient (Q24, int32) x signal (Q16, int32) formed in int64 and shifted back by 24
+with rounding; the design checks that the coefficients of every such sum add up to less than 64
+in magnitude (2^30 in Q24), so with operands that are int32 or the difference of two int32
+(< 2^32), |sum| < 2^62 and the int64 accumulator cannot overflow; each result is saturated to
+int32. The ADC scale 1/728 A per count is Q32 (5.9e6 in int32: 23 significant bits where Q24
+would leave 15); times a 12-bit reading it stays below 2^35.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+
+from plant_emulator.params import ParamsError, RobotParams, load_params
+
+FORMAT = "x80hil-kalman-1"
+Q_COEF = 24          # model and gain coefficients: Q8.24
+Q_SIG = 16           # states, measurements, inputs: Q16.16 (firmware/fixedpoint.py)
+Q_ADC = 32           # amps per ADC count: Q0.32
+COEF_ROW_LIMIT = 64.0  # sum of |coefficients| of one accumulation, real units
+
+# State order of the augmented model.
+P, W, D, PP, WP = range(5)
+STATE_NAMES = ("p_counts", "w_wheel_rad_s", "d_load_amps", "p_prev_counts", "w_prev_wheel_rad_s")
+
+DEFAULT_TS = 0.02
+DEFAULT_LOAD_NOISE = 0.1      # A (load-equivalent current) per sqrt(period)
+DEFAULT_SPEED_NOISE = 0.01    # wheel rad/s per sqrt(period)
+DEFAULT_SIGN_SIGMAS = 3.0
+ENCODER_QUANT_VAR = 1.0 / 12.0
+
+
+def _positive(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+    return value
+
+
+def _q(x: float, frac: int) -> int:
+    """Nearest fixed-point value (half away from zero); refuses what int32 cannot hold."""
+    scaled = x * (1 << frac)
+    q = int(scaled + 0.5) if scaled >= 0 else -int(-scaled + 0.5)
+    if not -(1 << 31) <= q < (1 << 31):
+        raise ValueError(f"constant {x!r} does not fit int32 at Q{frac}")
+    return q
+
+
+@dataclass(frozen=True)
+class KalmanDesign:
+    """The float design (numpy arrays) and the fixed-point constants derived from it."""
+    ts: float
+    F: np.ndarray          # 5x5 state transition
+    B: np.ndarray          # 5x2 input matrix on [u_{k-1}, u_{k-2}] (the second column is zero)
+    H: np.ndarray          # 2x5 measurement matrix: [count + 0.5, signed mean current]
+    Dm: np.ndarray         # 2x2 feedthrough of [u_{k-1}, u_{k-2}] into the measurements
+    Q: np.ndarray
+    R: np.ndarray
+    K: np.ndarray          # 5x2 steady-state gain
+    P_prior: np.ndarray    # steady-state covariance after predict
+    P_post: np.ndarray     # ... and after update
+    K_enc: np.ndarray      # 5x1 steady-state gain with the encoder alone (ADC at full scale)
+    lam: float             # S12/S11: current per count of position innovation (ML sign rule)
+    sign_threshold: float  # A: |I_enc| beyond which its sign is trusted
+    encoder_gate: float    # counts: |e_p| beyond which the prior is not trusted with the sign
+    constants: dict = field(repr=False)
+
+    @property
+    def closed_loop(self) -> np.ndarray:
+        """Error dynamics of the steady-state filter, (I - K H) F."""
+        return (np.eye(5) - self.K @ self.H) @ self.F
+
+
+def design(params: RobotParams, ts: float = DEFAULT_TS, *, load_noise: float = DEFAULT_LOAD_NOISE,
+           speed_noise: float = DEFAULT_SPEED_NOISE, encoder_var: float = ENCODER_QUANT_VAR,
+           adc_noise_counts: float | None = None, sign_sigmas: float = DEFAULT_SIGN_SIGMAS) -> KalmanDesign:
+    """Design the filter for one motor. Noise arguments are standard deviations per control
+    period (load_noise in A of load-equivalent current, speed_noise in wheel rad/s), the encoder
+    variance in count^2 and the ADC noise in counts (default: the parameter file's noise with the
+    ADC's rounding, sqrt(sigma^2 + 1/12)). Raises ValueError naming a bad input."""
+    if not isinstance(params, RobotParams):
+        raise ValueError(f"params must be a RobotParams, got {type(params).__name__}")
+    ts = _positive("control period ts (s)", ts)
+    load_noise = _positive("load_noise (A per period)", load_noise)
+    speed_noise = _positive("speed_noise (rad/s per period)", speed_noise)
+    encoder_var = _positive("encoder_var (count^2)", encoder_var)
+    sign_sigmas = _positive("sign_sigmas", sign_sigmas)
+    if adc_noise_counts is None:
+        adc_noise_counts = math.sqrt(params.current_adc_noise ** 2 + 1.0 / 12.0)
+    adc_noise_counts = _positive("adc_noise_counts (ADC counts)", adc_noise_counts)
+
+    p = params
+    ra, la, ka, n = p.armature_resistance, p.armature_inductance, p.motor_constant, p.gear_ratio
+    j = p.rotor_inertia + p.reflected_inertia
+    g = 1.0 - p.brush_drop_fraction
+    c = p.encoder_counts_per_rev / (2.0 * math.pi)
+    a = (ka * ka / ra + p.viscous_damping) / j
+    bu = ka * g / (ra * j * n)
+    bd = ka / (j * n)
+
+    ac = np.array([[0.0, c, 0.0], [0.0, -a, -bd], [0.0, 0.0, 0.0]])
+    bc = np.array([0.0, bu, 0.0])
+    m = np.zeros((4, 4))
+    m[:3, :3], m[:3, 3] = ac, bc
+    e = scipy.linalg.expm(m * ts)
+    phi, gam = e[:3, :3], e[:3, 3]
+    # Van Loan: white noise on w and d with the given per-period standard deviations.
+    qc = np.diag([0.0, speed_noise ** 2 / ts, load_noise ** 2 / ts])
+    v = np.zeros((6, 6))
+    v[:3, :3], v[:3, 3:], v[3:, 3:] = -ac, qc, ac.T
+    ev = scipy.linalg.expm(v * ts)
+    q3 = ev[3:, 3:].T @ ev[:3, 3:]
+    q3 = 0.5 * (q3 + q3.T)
+
+    F = np.zeros((5, 5))
+    F[:3, :3] = phi
+    F[PP, P] = F[WP, W] = 1.0
+    B = np.zeros((5, 2))
+    B[:3, 0] = gam
+    Q = np.zeros((5, 5))
+    Q[:3, :3] = q3
+    tau = la / ra
+    cp = ka * n / (ra * c * ts)            # A per count of position increment
+    cw = ka * n * tau / (ra * ts)          # A per wheel rad/s of speed change (inductive)
+    cu1 = g / ra * (1.0 - tau / ts)
+    cu2 = g / ra * (tau / ts)
+    H = np.array([[1.0, 0.0, 0.0, 0.0, 0.0], [-cp, cw, 0.0, cp, -cw]])
+    Dm = np.array([[0.0, 0.0], [cu1, cu2]])
+    R = np.diag([encoder_var, (adc_noise_counts / p.current_adc_counts_per_amp) ** 2])
+
+    P_prior, K = _steady_state(F, H, Q, R)
+    P_post = (np.eye(5) - K @ H) @ P_prior
+    P_post = 0.5 * (P_post + P_post.T)
+    _, K_enc = _steady_state(F, H[:1], Q, R[:1, :1])
+    S = H @ P_prior @ H.T + R
+    lam = float(S[0, 1] / S[0, 0])
+    # I_enc = I_pred - cp*e_p depends on the prior only through w, p_prev, w_prev.
+    a_enc = np.array([0.0, cw, 0.0, cp, -cw])
+    sign_threshold = sign_sigmas * math.sqrt(float(a_enc @ P_prior @ a_enc) + cp * cp * encoder_var)
+    # A counter innovation beyond this many sigmas means the model broke (a load step): the
+    # steady-state prior is then not to be trusted with the sign.
+    encoder_gate = sign_sigmas * math.sqrt(float(S[0, 0]))
+
+    for name, mat in (("closed loop", (np.eye(5) - K @ H) @ F),
+                      ("encoder-only closed loop", (np.eye(5) - K_enc @ H[:1]) @ F)):
+        rho = max(abs(np.linalg.eigvals(mat)))
+        if not rho < 1.0:
+            raise ValueError(f"{name} of the filter is not stable (spectral radius {rho:.4f})")
+
+    coef = {
+        "pw": F[P, W], "pd": F[P, D], "pu": B[P, 0],
+        "ww": F[W, W], "wd": F[W, D], "wu": B[W, 0],
+        "cu1": cu1, "cu2": cu2, "cp": cp, "cw": cw, "lam": lam,
+    }
+    for i, name in enumerate(STATE_NAMES):
+        coef[f"k{i}p"], coef[f"k{i}i"] = K[i, 0], K[i, 1]
+        coef[f"e{i}p"] = K_enc[i, 0]
+    rows = {"dp": ("pw", "pd", "pu"), "w": ("ww", "wd", "wu"), "current": ("cu1", "cu2", "cp", "cw"),
+            **{f"update {s}": (f"k{i}p", f"k{i}i") for i, s in enumerate(STATE_NAMES)}}
+    for row, names in rows.items():
+        total = sum(abs(coef[k]) for k in names)
+        if not total < COEF_ROW_LIMIT:
+            raise ValueError(f"coefficients of the {row} sum to {total:.3g} >= {COEF_ROW_LIMIT}: "
+                             "they do not fit the Q8.24 int64 accumulator with margin")
+    constants = {
+        "format": FORMAT,
+        "q_coef": Q_COEF, "q_signal": Q_SIG, "q_adc": Q_ADC,
+        "ts": ts,
+        "params_sha256": p.sha256,
+        "encoder_modulus": p.encoder_modulus,
+        "counts_per_rev": p.encoder_counts_per_rev,
+        "adc_full_scale": p.current_adc_full_scale,
+        "amps_per_count": 1.0 / p.current_adc_counts_per_amp,
+        "adc_offset_amps": p.current_adc_offset / p.current_adc_counts_per_amp,
+        "amps_per_count_q32": _q(1.0 / p.current_adc_counts_per_amp, Q_ADC),
+        "adc_offset_q32": _q(p.current_adc_offset / p.current_adc_counts_per_amp, Q_ADC),
+        "sign_threshold_q16": _q(sign_threshold, Q_SIG),
+        "encoder_gate_q16": _q(encoder_gate, Q_SIG),
+        "coef_q24": {k: _q(val, Q_COEF) for k, val in coef.items()},
+        "coef_float": {k: float(val) for k, val in coef.items()},
+        "noise": {"load_noise_a": load_noise, "speed_noise_rad_s": speed_noise,
+                  "encoder_var_count2": encoder_var, "adc_noise_counts": adc_noise_counts,
+                  "sign_sigmas": sign_sigmas},
+        "state": list(STATE_NAMES),
+    }
+    return KalmanDesign(ts, F, B, H, Dm, Q, R, K, P_prior, P_post, K_enc, lam, sign_threshold,
+                        encoder_gate, constants)
+
+
+def _steady_state(F, H, Q, R):
+    """Steady-state prior covariance and gain: the filter form of the discrete Riccati equation."""
+    P = scipy.linalg.solve_discrete_are(F.T, H.T, Q, R)
+    P = 0.5 * (P + P.T)
+    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+    return P, K
+
+
+# ---- the float reference: the same filter on filterpy's KalmanFilter --------------------------
+
+class ReferenceFilter:
+    """The float reference of `KalmanQ16`: filterpy's KalmanFilter with the design's matrices, P
+    initialised at the steady-state covariance (so its gain is the steady-state gain at every
+    step), fed exactly what the firmware is fed. Positions are absolute (unwrapped) counts."""
+
+    def __init__(self, des: KalmanDesign):
+        from filterpy.kalman import KalmanFilter
+
+        self.des = des
+        self.kf = KalmanFilter(dim_x=5, dim_z=2, dim_u=2)
+        self.kf.F, self.kf.B, self.kf.H = des.F.copy(), des.B.copy(), des.H.copy()
+        self.kf.Q, self.kf.R = des.Q.copy(), des.R.copy()
+        c = des.constants
+        self.modulus, self.full_scale = c["encoder_modulus"], c["adc_full_scale"]
+        self.amps_per_count, self.offset = c["amps_per_count"], c["adc_offset_amps"]
+        self.cp = c["coef_float"]["cp"]
+        self.last = None
+        self.position = 0
+        self.u2 = 0.0
+        self.negative = False
+        # Running maxima of every operand the fixed-point bound needs (fixed_point_error_bound).
+        self.maxima = dict.fromkeys(("w", "d", "u", "dp", "dw", "e_p", "e_i", "adc"), 0.0)
+
+    def _track(self, **values) -> None:
+        mx = self.maxima
+        for k, v in values.items():
+            v = abs(float(v))
+            if v > mx[k]:
+                mx[k] = v
+
+    def update(self, raw_count: int, adc: int, u_prev: float) -> tuple[float, float]:
+        kf, des = self.kf, self.des
+        if self.last is None:
+            self.last, self.position, self.u2 = raw_count, 0, u_prev
+            kf.x = np.array([[0.5], [0.0], [0.0], [0.5], [0.0]])
+            kf.P = des.P_post.copy()
+            return 0.0, 0.0
+        delta = (raw_count - self.last + self.modulus // 2) % self.modulus - self.modulus // 2
+        self.last = raw_count
+        self.position += delta
+        uv = np.array([[u_prev], [self.u2]])
+        kf.predict(u=uv)
+        x = kf.x[:, 0]
+        feed = des.Dm @ uv
+        pred = des.H @ kf.x + feed
+        e_p = self.position + 0.5 - float(pred[0, 0])
+        i_pred = float(pred[1, 0])
+        self._track(w=x[W], d=x[D], u=u_prev, dp=x[P] - x[PP], dw=x[W] - x[WP], e_p=e_p, adc=adc)
+        if adc >= self.full_scale:
+            # ADC clipped: the encoder alone, with its own steady-state gain (and P kept at the
+            # joint steady state, so the next period's gain is the steady-state one again).
+            kf.x = kf.x + des.K_enc * e_p
+            kf.P = des.P_post.copy()
+        else:
+            i_enc = i_pred - self.cp * e_p
+            if abs(i_enc) > des.sign_threshold or abs(e_p) > des.encoder_gate:
+                self.negative = i_enc < 0
+            else:
+                self.negative = i_pred + des.lam * e_p < 0
+            mag = adc * self.amps_per_count - self.offset
+            z_i = -mag if self.negative else mag
+            self._track(e_i=z_i - i_pred)
+            kf.update(np.array([[self.position + 0.5], [z_i]]) - feed)
+        x = kf.x[:, 0]
+        self._track(w=x[W], d=x[D], dp=x[P] - x[PP], dw=x[W] - x[WP])
+        out = des.H @ kf.x + des.Dm @ uv
+        self.u2 = u_prev
+        return float(kf.x[W, 0]), float(out[1, 0])
+
+
+# ---- the fixed-point error bound --------------------------------------------------------------
+
+def fixed_point_error_bound(des: KalmanDesign, maxima: dict) -> dict:
+    """Bound on |fixed-point - float| of the speed (rad/s) and current (A) estimates.
+
+    `maxima` bounds the magnitudes of the signals over the run: w, d, u (V), dp (counts advanced
+    per period), dw (speed change per period), e_p (counts), e_i (A), adc (counts).
+
+    Derivation. The firmware runs x' = (I - K H)(F x + B u) + K (z - D u) with every coefficient
+    c replaced by its Q24 value c_q (|c_q - c| known) and each accumulation rounded once to Q16
+    (<= 2^-17). Against the exact recursion started from the same (exactly representable) state,
+    the error e obeys e_{k+1} = A e_k + eta_k with A = (I - K H) F and a local error
+    |eta| <= |I - K H| r_pred + |K_i| r_zi + r_upd elementwise, where
+        r_pred = [sum |dc| |operand| + 2^-17 for dp and for w; 0 for d, p_prev, w_prev (copies)]
+        r_zi   = error of the current innovation: its prediction's coefficient and rounding
+                 errors plus the ADC scale's (|d(1/728)| adc + 2^-17)
+        r_upd  = |dK_p| |e_p| + |dK_i| |e_i| + 2^-17 per state.
+    Hence |e_k| <= sum_n |A^n| eta (summed until the terms vanish). The speed bound is that
+    sum's w entry; the current output adds |H_I| |e| and its own coefficient and rounding error.
+    First order: the operands' fixed-point values differ from the float ones by the bound
+    itself, negligible against the maxima (callers give maxima with a margin). It assumes both
+    filters choose the same current sign every period (the test checks that separately)."""
+    c, cq = des.constants["coef_float"], des.constants["coef_q24"]
+    dq = {k: abs(cq[k] / 2.0 ** Q_COEF - c[k]) for k in c}
+    half = 2.0 ** -(Q_SIG + 1)
+    mx = {k: float(maxima[k]) for k in ("w", "d", "u", "dp", "dw", "e_p", "e_i", "adc")}
+    r_pred = np.zeros(5)
+    r_pred[P] = dq["pw"] * mx["w"] + dq["pd"] * mx["d"] + dq["pu"] * mx["u"] + half
+    r_pred[W] = dq["ww"] * mx["w"] + dq["wd"] * mx["d"] + dq["wu"] * mx["u"] + half
+    r_current = (dq["cu1"] * mx["u"] + dq["cu2"] * mx["u"] + dq["cp"] * mx["dp"] + dq["cw"] * mx["dw"]
+                 + half)
+    k = des.constants
+    d_apc = abs(k["amps_per_count_q32"] / 2.0 ** Q_ADC - k["amps_per_count"])
+    d_off = abs(k["adc_offset_q32"] / 2.0 ** Q_ADC - k["adc_offset_amps"])
+    r_zi = r_current + d_apc * mx["adc"] + d_off + half
+    r_upd = np.array([dq[f"k{i}p"] * mx["e_p"] + dq[f"k{i}i"] * mx["e_i"] + half for i in range(5)])
+    ikh = np.eye(5) - des.K @ des.H
+    eta = np.abs(ikh) @ r_pred + np.abs(des.K[:, 1]) * r_zi + r_upd
+    A = des.closed_loop
+    total = np.zeros(5)
+    power = np.eye(5)
+    for _ in range(100000):
+        total += np.abs(power) @ eta
+        power = A @ power
+        if np.abs(power).max() < 1e-12:
+            break
+    else:
+        raise ValueError("error bound series did not converge")
+    h_i = np.abs(des.H[1])
+    return {"state": total, "speed": float(total[W]),
+            "current": float(h_i @ total + r_current), "local": eta}
+
+
+# ---- output -----------------------------------------------------------------------------------
+
+def write_constants(des: KalmanDesign, path: str | Path) -> None:
+    """Write the constants as JSON, atomically (a temporary file renamed over the target)."""
+    path = Path(path)
+    text = json.dumps(des.constants, indent=1, sort_keys=True) + "\n"
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent or ".")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def summary(des: KalmanDesign) -> str:
+    c = des.constants
+    lines = [f"Kalman design ({FORMAT}): Ts {des.ts} s, params sha256 {c['params_sha256'][:12]}",
+             f"  states {', '.join(STATE_NAMES)}",
+             f"  closed-loop poles |(I-KH)F|: "
+             + ", ".join(f"{abs(z):.4f}" for z in sorted(np.linalg.eigvals(des.closed_loop), key=abs)),
+             f"  steady-state std: speed {math.sqrt(des.P_post[W, W]):.4f} rad/s, "
+             f"load {math.sqrt(des.P_post[D, D]):.4f} A, position {math.sqrt(des.P_post[P, P]):.4f} counts",
+             f"  sign rule: lam {des.lam:.6f} A/count, encoder-current threshold "
+             f"{des.sign_threshold:.4f} A, counter-innovation gate {des.encoder_gate:.4f} counts",
+             "  gain K (columns: count innovation, current innovation):"]
+    for i, name in enumerate(STATE_NAMES):
+        lines.append(f"    {name:20s} {des.K[i, 0]: .6e} {des.K[i, 1]: .6e}   (encoder only {des.K_enc[i, 0]: .6e})")
+    lines.append("  Q8.24 coefficients: " + ", ".join(f"{k}={v}" for k, v in c["coef_q24"].items()
+                                                     if not k.startswith(("k", "e"))))
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m tools.kalman_design", description=__doc__.split("\n")[0])
+    ap.add_argument("--params", help="robot parameter file (default: the built-in X80 set)")
+    ap.add_argument("--ts", type=float, default=DEFAULT_TS, help="control period, s")
+    ap.add_argument("--load-noise", type=float, default=DEFAULT_LOAD_NOISE,
+                    help="load random walk, A (equivalent armature current) per sqrt(period)")
+    ap.add_argument("--speed-noise", type=float, default=DEFAULT_SPEED_NOISE,
+                    help="speed process noise, wheel rad/s per sqrt(period)")
+    ap.add_argument("--out", help="write the fixed-point constants to this JSON file")
+    args = ap.parse_args(argv)
+    try:
+        des = design(load_params(args.params), args.ts, load_noise=args.load_noise,
+                     speed_noise=args.speed_noise)
+    except (ParamsError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(summary(des))
+    if args.out:
+        try:
+            write_constants(des, args.out)
+        except OSError as exc:
+            print(f"error: cannot write {args.out}: {exc.strerror}", file=sys.stderr)
+            return 2
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
