@@ -3,8 +3,15 @@
 Pure: no I/O, no clock, no allocation after construction. The I/O shells (CAN, later serial)
 read the sensors, call `step` once per period and send what it returns.
 
-Per motor: encoder odometry -> wheel speed (Q16 rad/s); current ADC -> current magnitude (Q16 A);
-then the selected controller computes the setpoint (Q16 V in voltage mode).
+Per motor: the estimator turns the encoder counter and the current ADC into wheel speed (Q16
+rad/s) and the signed armature current (Q16 A); then the selected controller computes the
+setpoint (Q16 V in voltage mode, Q16 A in current mode).
+
+Estimators: the Kalman filter (firmware/kalman.py, constants from tools/kalman_design.py) when
+the config carries its constants and the drive is voltage-commanded (its model takes the applied
+voltage as input); otherwise the count difference per period, with the ADC's magnitude signed like
+the previous command (right for a current-commanded drive, whose inner loop tracks the command's
+sign; wrong for a voltage drive while it regenerates, which is one reason the filter is the default).
 """
 from __future__ import annotations
 
@@ -12,6 +19,7 @@ from dataclasses import dataclass
 
 from .encoder import EncoderOdometry
 from .fixedpoint import clamp, to_q
+from .kalman import KalmanQ16
 from .pid import PidQ16
 
 MODE_VOLTAGE = 0
@@ -39,6 +47,9 @@ class FirmwareConfig:
     terrain_ends_counts: tuple = ()
     terrain_torque: tuple = ()
     dmc_preview_speed: float | None = None
+    # Kalman filter constants (tools/kalman_design.py); None: count-difference speed.
+    kalman: dict | None = None
+    current_limit: float = 5.6    # A, the current-mode setpoint range (the ADC's full scale)
 
 
 class OpenLoop:
@@ -68,7 +79,7 @@ class PidSpeed:
 
 # Controller classes: built from a FirmwareConfig, each has a class attribute `mode` and
 # `update(motor, speed_q, current_q, distance_counts) -> setpoint_q` (speed Q16 wheel rad/s,
-# current Q16 A, distance in encoder counts along the path, setpoint Q16 V or A by `mode`).
+# signed current Q16 A, distance in encoder counts along the path, setpoint Q16 V or A by `mode`).
 CONTROLLERS = {"open-loop": OpenLoop, "pid": PidSpeed}
 
 from .dmc import DmcCurrent, DmcVoltage  # noqa: E402  (dmc does not import core)
@@ -87,21 +98,33 @@ class FirmwareCore:
         self.config = config
         self.controller = controller
         self.mode = self.controller.mode
-        self.odometry = tuple(EncoderOdometry(config.counts_per_rev, config.encoder_modulus, config.ts)
-                              for _ in range(2))
+        if config.kalman is not None and self.mode == MODE_VOLTAGE:
+            self.kalman = tuple(KalmanQ16(config.kalman, ts=config.ts) for _ in range(2))
+            self.odometry = None
+        else:
+            self.kalman = None
+            self.odometry = tuple(EncoderOdometry(config.counts_per_rev, config.encoder_modulus, config.ts)
+                                  for _ in range(2))
         self.amps_per_count_q = to_q(1.0 / config.adc_counts_per_amp)
-        self.limit_q = to_q(config.voltage_limit)
+        self.limit_q = to_q(config.voltage_limit if self.mode == MODE_VOLTAGE else config.current_limit)
         self.speed_q = [0, 0]
         self.current_q = [0, 0]
         self.command_q = [0, 0]
 
     def step(self, counts: tuple[int, int], adc: tuple[int, int]) -> list[int]:
         """One control period: sensor readings in, the two setpoints (Q16, unit by `mode`) out."""
-        for m in (0, 1):
-            self.speed_q[m] = self.odometry[m].update(counts[m])
-            self.current_q[m] = adc[m] * self.amps_per_count_q
+        if self.kalman is not None:
+            for m in (0, 1):   # command_q still holds the voltage applied over the last period
+                self.speed_q[m], self.current_q[m] = self.kalman[m].update(counts[m], adc[m], self.command_q[m])
+            wheels = self.kalman
+        else:
+            for m in (0, 1):
+                self.speed_q[m] = self.odometry[m].update(counts[m])
+                magnitude = adc[m] * self.amps_per_count_q
+                self.current_q[m] = -magnitude if self.command_q[m] < 0 else magnitude
+            wheels = self.odometry
         # Distance along the path: the mean of both wheels, in encoder counts.
-        distance = (self.odometry[0].total + self.odometry[1].total) // 2
+        distance = (wheels[0].total + wheels[1].total) // 2
         for m in (0, 1):
             u = self.controller.update(m, self.speed_q[m], self.current_q[m], distance)
             self.command_q[m] = clamp(u, -self.limit_q, self.limit_q)

@@ -6,7 +6,7 @@ Integer Q16.16 arithmetic as firmware/fixedpoint.py, all state preallocated at c
 I/O. tests/c/dmc_step.c does the same step in C99, bit for bit. Per motor and period:
   1. measured outputs, motor side: omega = speed_q * gear ratio (speed_q is WHEEL rad/s; from the
      encoder now, from the Kalman filter later: either is just `speed_q`). The voltage model also
-     uses the current: the ADC gives its magnitude, the sign is the model's predicted current's.
+     uses the current, signed, as the firmware core's estimator gives it.
   2. offset-free by DMC's output correction: an internal model x runs on the applied moves and the
      previewed torque (an independent model, so sensor noise does not enter through kx), and the
      bias b = y_meas - x, filtered b += bias_gain*(y_meas - x - b), shifts every prediction over
@@ -138,9 +138,8 @@ class _Dmc:
         # 1-2: measured outputs and the filtered output bias.
         omega = sat32(rsh(speed_q * t.gear_q, 16))
         b[w] = sat32(b[w] + rsh(t.bias_q * sat32(omega - x[w] - b[w]), 16))
-        if w == 0:      # voltage model: the current is output 1, signed like the model's
-            cur = current_q if x[1] >= 0 else -current_q
-            b[1] = sat32(b[1] + rsh(t.bias_q * sat32(cur - x[1] - b[1]), 16))
+        if w == 0:      # voltage model: the (signed) current is output 1
+            b[1] = sat32(b[1] + rsh(t.bias_q * sat32(current_q - x[1] - b[1]), 16))
         # 3-4: preview, law, constraints.
         pv, d0 = preview_q(t, self.ends, self.taus, distance_counts, self.inv_step_q)
         wb[0] = sat32(self.ref[0] - b[0])

@@ -13,7 +13,7 @@ from plant_emulator.terrain import TerrainError
 from . import compare as cmp
 from .offline import run_offline
 from .record import RunRecord, write_json, write_outputs
-from .scenario import DEFAULT_DURATION, DEFAULT_SPEED_REF, make_scenario
+from .scenario import DEFAULT_DURATION, DEFAULT_SPEED_REF, ESTIMATORS, make_scenario
 
 
 def plot_run(rec, path) -> None:
@@ -36,6 +36,9 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=None, help=f"seconds to run (default {DEFAULT_DURATION:g})")
     p.add_argument("--speed-ref", type=float, default=None,
                    help=f"ground speed setpoint in m/s (default {DEFAULT_SPEED_REF:g})")
+    p.add_argument("--estimator", default=None, choices=ESTIMATORS,
+                   help="firmware speed/current estimator: the Kalman filter (default) or the raw "
+                        "encoder count difference per period")
 
 
 def add_parsers(sub) -> None:
@@ -63,6 +66,7 @@ def scenario_from_args(args, controller: str, **extra):
         return make_scenario(controller, terrain=args.terrain, params=args.params,
                              overrides=parse_overrides(args.set), seed=args.seed,
                              **{"duration": args.duration, "speed_ref": args.speed_ref,
+                                "estimator": args.estimator,
                                 **extra})   # a compare entry's own options win (named tunings)
     except (ParamsError, TerrainError) as exc:
         raise ValueError(str(exc)) from None

@@ -24,6 +24,8 @@ class CompareEntry:
 ENTRIES = [
     CompareEntry("open-loop", "open-loop", paper="open-loop"),
     CompareEntry("pid", "pid", paper="pid"),
+    # Full voltage throughout: the yardstick for the predictive tunings below, which end up there.
+    CompareEntry("open-loop-4.3v", "open-loop", {"open_loop_voltage": 4.3}),
 ]
 
 # The predictive controllers (issue 3): the paper's settings (Np = Nc = 400, Ts = 0.02 s, weights

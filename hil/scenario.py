@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 from firmware.core import FirmwareConfig
 from plant_emulator.params import RobotParams, load_params
 from plant_emulator.terrain import Terrain, load_terrain
 from tools import mpc_qp  # noqa: F401  (registers the host-side "mpc-qp" controller)
 from tools.gains import firmware_fields
+from tools.kalman_design import design as design_kalman
 
 # The paper: a 14 s run sampled at Ts = 20 ms.
 DEFAULT_TS = 0.02
@@ -32,6 +34,7 @@ class Scenario:
     speed_ref: float = DEFAULT_SPEED_REF
     open_loop_voltage: float = DEFAULT_OPEN_LOOP_VOLTAGE
     controller_options: dict = field(default_factory=dict)
+    estimator: str = "kalman"      # or "difference": the raw count difference per period
 
     @property
     def n_steps(self) -> int:
@@ -50,8 +53,19 @@ class Scenario:
             wheel_radius=p.wheel_radius, adc_counts_per_amp=p.current_adc_counts_per_amp,
             voltage_limit=self.voltage_limit, speed_ref=self.speed_ref,
             open_loop_voltage=self.open_loop_voltage,
+            kalman=kalman_constants(p, self.ts) if self.estimator == "kalman" else None,
+            current_limit=p.current_adc_full_scale / p.current_adc_counts_per_amp,
             **(firmware_fields(p, self.terrain, self.controller, self.ts, self.controller_options)
                if self.controller in PREDICTIVE else {}))
+
+
+ESTIMATORS = ("kalman", "difference")
+
+
+@lru_cache(maxsize=8)
+def kalman_constants(params: RobotParams, ts: float) -> dict:
+    """The filter's fixed-point constants for these parameters (designed once per set)."""
+    return design_kalman(params, ts).constants
 
 
 def make_scenario(controller: str, terrain: str = "ditch", params: str | None = None,
@@ -60,5 +74,7 @@ def make_scenario(controller: str, terrain: str = "ditch", params: str | None = 
     parameter overrides."""
     if kw.get("duration") is not None and kw["duration"] <= 0:
         raise ValueError(f"duration must be > 0 s, got {kw['duration']}")
+    if kw.get("estimator") not in (None, *ESTIMATORS):
+        raise ValueError(f"unknown estimator {kw['estimator']!r}; choose from {', '.join(ESTIMATORS)}")
     kw = {k: v for k, v in kw.items() if v is not None}
     return Scenario(controller=controller, terrain=load_terrain(terrain), params=load_params(params, overrides), **kw)

@@ -51,8 +51,7 @@ static int32_t step(int32_t speed_q, int32_t current_q, int64_t dist) {
     int64_t pv, ux, uw, freew, x0, x1;
     bias[w] = sat32(bias[w] + rsh((int64_t)DMC_BIAS_Q * sat32((int64_t)omega - x[w] - bias[w]), 16));
     if (w == 0) {
-        int32_t cur = x[1] >= 0 ? current_q : -current_q;
-        bias[1] = sat32(bias[1] + rsh((int64_t)DMC_BIAS_Q * sat32((int64_t)cur - x[1] - bias[1]), 16));
+        bias[1] = sat32(bias[1] + rsh((int64_t)DMC_BIAS_Q * sat32((int64_t)current_q - x[1] - bias[1]), 16));
     }
     pv = preview(dist, &d0);
     wb0 = sat32((int64_t)ref[0] - bias[0]);
