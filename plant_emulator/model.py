@@ -10,8 +10,8 @@ Road load of eq 4, per motor, with N the gear ratio (the paper's i_gb = 1/N):
     T_mech = Theta*m*r^2/(2*eta*N^2) * domega/dt + m*g*r/(2*eta*N) * (f*cos(a)*tanh(v/v0) + sin(a))
 The inertial term is folded into the motor's inertia (J_eff = J + reflected inertia) so the state
 equation stays explicit; the rest is the load torque `road_torque`. Like the paper we divide by eta
-in both directions of power flow (on a steep downhill a real gearbox would pass eta times, not
-1/eta times, the gravity torque; kept as in the paper, see README). Rolling resistance follows
+in both directions of power flow by default (on a steep downhill a real gearbox would pass eta
+times, not 1/eta times, the gravity torque: the parameter overrun_efficiency chooses, see README). Rolling resistance follows
 tanh(v/v0): it opposes motion, is zero at rest and never pushes a robot backwards.
 
 `DriveModel.derivatives` is the continuous right-hand side (the reference solver uses it).
@@ -58,13 +58,11 @@ class DriveModel:
         a[S, OMEGA] = self.m_per_rad
         a[Q_L, I_L] = a[Q_R, I_R] = 1.0
         self.a, self.b = a, b
-        # Per segment: its span (the first and last extend without end), and the load torque's
-        # slope and rolling parts; the segment of the last call is tried first.
+        # Per segment: its span (the first and last extend without end) and slope; the segment of
+        # the last call is tried first.
         bounds = [-math.inf, *terrain.boundaries_m, math.inf]
         self._spans = tuple(zip(bounds[:-1], bounds[1:]))
-        k = p.load_torque_scale
-        self._gravity = tuple(k * math.sin(math.radians(a)) for a in terrain.slopes_deg)
-        self._rolling = tuple(k * p.rolling_coefficient * math.cos(math.radians(a)) for a in terrain.slopes_deg)
+        self._slopes = tuple(math.radians(a) for a in terrain.slopes_deg)
         self._seg = 0
 
     def road_torque(self, s: float, v: float) -> float:
@@ -73,7 +71,7 @@ class DriveModel:
         lo, hi = self._spans[i]
         if not lo <= s < hi:
             i = self._seg = self.terrain.segment_index(s)
-        return self._rolling[i] * math.tanh(v / self.params.rolling_smoothing_speed) + self._gravity[i]
+        return self.params.motor_load_torque(self._slopes[i], math.tanh(v / self.params.rolling_smoothing_speed))
 
     def derivatives(self, x, v_left: float, v_right: float) -> np.ndarray:
         d = self.road_torque(x[S], x[OMEGA] * self.m_per_rad)

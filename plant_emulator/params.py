@@ -37,6 +37,7 @@ class RobotParams:
     viscous_damping: float
     gear_ratio: float
     gearbox_efficiency: float
+    overrun_efficiency: float
     mass: float
     rolling_coefficient: float
     mass_factor: float
@@ -70,6 +71,15 @@ class RobotParams:
         return (self.mass * self.gravity * self.wheel_radius
                 / (2.0 * self.gearbox_efficiency * self.gear_ratio))
 
+    def motor_load_torque(self, slope_rad: float, rolling_factor: float = 1.0) -> float:
+        """Road load on each motor (N*m), eq 4 without its inertial term: slope plus rolling
+        resistance times rolling_factor (tanh(v/v0) in the plant, 1 when moving forward). Where
+        the wheel drives the motor (negative torque) the gearbox passes overrun_efficiency of the
+        wheel torque instead of 1/gearbox_efficiency."""
+        t = self.load_torque_scale * (self.rolling_coefficient * math.cos(slope_rad) * rolling_factor
+                                      + math.sin(slope_rad))
+        return t if t >= 0 else t * self.gearbox_efficiency * self.overrun_efficiency
+
     @property
     def meters_per_motor_radian(self) -> float:
         return self.wheel_radius / self.gear_ratio
@@ -96,6 +106,7 @@ _RULES = {
     "viscous_damping": (float, *_NONNEG),
     "gear_ratio": (float, *_POSITIVE),
     "gearbox_efficiency": (float, *_FRACTION),
+    "overrun_efficiency": (float, lambda v: 0 < v <= 2, "must be in (0, 2]"),
     "mass": (float, *_POSITIVE),
     "rolling_coefficient": (float, lambda v: 0 <= v < 1, "must be in [0, 1)"),
     "mass_factor": (float, lambda v: v >= 1, "must be >= 1 (rotating masses add inertia)"),

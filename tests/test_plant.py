@@ -97,3 +97,14 @@ def test_same_seed_same_record():
     a = run_offline(make_scenario("pid", seed=3))
     b = run_offline(make_scenario("pid", seed=3))
     assert np.array_equal(a.motor["v_a"], b.motor["v_a"]) and a.metrics()["energy_j"] == b.metrics()["energy_j"]
+
+
+def test_overrun_efficiency_scales_only_the_torque_that_drives_the_motor():
+    paper = load_params()                                   # 1/eta: eq 4 as the paper writes it
+    physical = load_params(overrides={"overrun_efficiency": paper.gearbox_efficiency})
+    down, up = math.radians(-47), math.radians(13)
+    eq4 = lambda a: paper.load_torque_scale * (paper.rolling_coefficient * math.cos(a) + math.sin(a))
+    assert paper.motor_load_torque(down) == pytest.approx(eq4(down), rel=1e-12)
+    assert paper.motor_load_torque(up) == pytest.approx(eq4(up), rel=1e-12)
+    assert physical.motor_load_torque(up) == paper.motor_load_torque(up)
+    assert physical.motor_load_torque(down) == pytest.approx(eq4(down) * paper.gearbox_efficiency ** 2, rel=1e-12)

@@ -192,7 +192,8 @@ def quantise(values, shift: int) -> list:
 def fixed_tables(params: RobotParams, s: Settings, a, b, e, g: dict) -> dict:
     p = params
     prefix = np.concatenate([[0.0], np.cumsum(g["kd"])])
-    tau_max = p.load_torque_scale * (1.0 + p.rolling_coefficient)   # any slope, v > 0
+    # any slope, v > 0, either direction of power flow (see RobotParams.motor_load_torque)
+    tau_max = p.load_torque_scale * (1.0 + p.rolling_coefficient) * max(1.0, p.gearbox_efficiency * p.overrun_efficiency)
     sh = {"a": shift_for(a), "b": shift_for(b), "e": shift_for(e), "kx": shift_for(g["kx"]),
           "kw": shift_for(g["kw"]), "p": shift_for(prefix), "tau": shift_for([tau_max], TORQUE_BITS)}
     w = OMEGA_INDEX[s.model]
@@ -348,8 +349,7 @@ def terrain_map(params: RobotParams, terrain) -> tuple[tuple[int, ...], tuple[fl
     for length in terrain.lengths_m:
         end += length
         ends.append(int(round(end * counts_per_m)))
-    torques = tuple(params.load_torque_scale * (params.rolling_coefficient * math.cos(math.radians(a))
-                                                + math.sin(math.radians(a))) for a in terrain.slopes_deg)
+    torques = tuple(params.motor_load_torque(math.radians(a)) for a in terrain.slopes_deg)
     return tuple(ends[:-1]), torques
 
 

@@ -1,0 +1,265 @@
+"""The plant emulator as a bus process: a thin shell around `Plant`, `Sensors` and the motor
+drivers. The physics is the model's; this file only moves frames (hil/x80hil.dbc via hil.wire).
+
+Per control period k the plant
+  1. has published EncoderFeedback(k) and CurrentFeedback(k) (the sensors read at the start of k),
+  2. waits for its clock: a Step(k) frame (lockstep) or the wall-clock tick t0 + (k+1)*Ts
+     (realtime),
+  3. applies the motor commands answering feedback k (or, if none came in time, holds the last
+     valid one and flags the period late), steps the physics one period,
+  4. publishes EncoderFeedback(k+1), CurrentFeedback(k+1) and then the truth group of period k
+     (TruthIndex then four Truth* frames, float32) for the run record.
+After the last period it publishes a Final truth group (the state after the run) and its status
+says DONE. The same calls in the same order as hil/offline.py, so with the same seed a lockstep
+run computes the offline run bit for bit (its feedback and command frames are the offline run's
+sensor readings and setpoints exactly; the truth frames carry the record in float32).
+
+Watchdog: no valid command (decodes within the DBC ranges, rolling counter advanced, both motors
+in one mode) for 100 ms (lockstep: 5 periods of 20 ms; realtime: wall clock) and
+the motors coast at 0 V, the status says COASTING with ErrWatchdog set; a valid command resumes.
+Heartbeat: PlantStatus every 100 ms of wall time and on every state change.
+"""
+from __future__ import annotations
+
+import os
+import time
+
+from firmware.fixedpoint import from_q
+from hil import wire
+from hil.offline import make_driver
+from plant_emulator.model import S, Plant
+from plant_emulator.observe import sample
+from plant_emulator.sensors import Sensors
+
+HEARTBEAT_S = 0.1
+WATCHDOG_S = 0.1
+COMMAND_WAIT_S = 0.5        # lockstep: how long a Step waits for its commands (wall clock)
+IDLE_TIMEOUT_S = 60.0       # no frame from the runner for this long: give up
+
+
+class PlantShell:
+    def __init__(self, sc, bus, clock: str = "lockstep", command_wait: float = COMMAND_WAIT_S,
+                 watchdog_s: float = WATCHDOG_S, heartbeat_s: float = HEARTBEAT_S,
+                 idle_timeout: float = IDLE_TIMEOUT_S, autostart: bool = False):
+        if clock not in wire.CLOCKS:
+            raise ValueError(f"unknown clock {clock!r}; choose from {', '.join(wire.CLOCKS)}")
+        self.sc, self.bus, self.clock = sc, bus, clock
+        self.n = sc.n_steps
+        self.plant = Plant(sc.params, sc.terrain, sc.ts)
+        self.sensors = Sensors(sc.params, sc.seed)
+        self.drivers = {}
+        self.command_wait, self.heartbeat_s, self.idle_timeout = command_wait, heartbeat_s, idle_timeout
+        self.watchdog_s = watchdog_s
+        self.watchdog_steps = max(1, round(watchdog_s / sc.ts))
+        self.autostart = autostart
+        # Latest valid command per motor: (mode, setpoint Q16, step index low 16 bits).
+        self.cmd = [None, None]
+        self.last_counter = [None, None]
+        self.last_valid_step = -10**9       # plant step at which a valid command last arrived
+        self.last_valid_time = float("-inf")
+        self.k = 0
+        self.state = wire.PLANT_IDLE
+        self.err = {"ErrWatchdog": 0, "ErrBadCommand": 0, "ErrOverrun": 0, "ErrLateCommand": 0}
+        self.stats = {"late_commands": 0, "coast_periods": 0, "watchdog_trips": 0, "bad_commands": 0,
+                      "bad_frames": 0, "repeated_commands": 0, "out_of_order_steps": 0, "overruns": 0, "tick_lateness_ns": []}
+        self._hb_counter = self._truth_counter = 0
+        self._next_hb = 0.0
+        self._coasting = False
+        self._stop = False
+        self._last_runner_frame = time.monotonic()
+        self._parent = os.getppid()
+
+    # -- frames out ---------------------------------------------------------------------------
+    def send(self, name: str, **signals) -> None:
+        self.bus.send(wire.encode(name, **signals))
+
+    def heartbeat(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now < self._next_hb:
+            return
+        self._next_hb = now + self.heartbeat_s
+        self.send("PlantStatus", State=self.state, Counter=self._hb_counter, StepIndex=self.k,
+                  WatchdogTrips=min(self.stats["watchdog_trips"], 65535), **self.err)
+        self._hb_counter = (self._hb_counter + 1) & 0xFF
+        for key in ("ErrBadCommand", "ErrOverrun", "ErrLateCommand"):   # latched per heartbeat
+            self.err[key] = 0
+
+    def set_state(self, state: int) -> None:
+        if state != self.state:
+            self.state = state
+            self.heartbeat(force=True)
+
+    def publish_feedback(self) -> None:
+        counts, adc = self.sensors.read(self.plant.x[S], self.plant.mean_current)
+        self.send("EncoderFeedback", CountsLeft=counts[0], CountsRight=counts[1], StepIndex=self.k)
+        self.send("CurrentFeedback", AdcLeft=adc[0], AdcRight=adc[1], StepIndex=self.k)
+
+    def publish_truth(self, k: int, smp, final: bool, late: bool) -> None:
+        p = self.plant
+        applied = (0.0, 0.0) if final else p.applied
+        current = (0.0, 0.0) if final else p.mean_current
+        self.send("TruthIndex", StepIndex=k, Coasting=int(self._coasting and not final),
+                  Final=int(final), LateCommand=int(late), Counter=self._truth_counter,
+                  TMech=smp.t_mech)
+        self._truth_counter = (self._truth_counter + 1) & 0x1F
+        self.send("TruthTimeDistance", TimeOffset=smp.t - k * self.sc.ts, Distance=smp.s)
+        self.send("TruthOmegaXi", Omega=smp.omega, Xi=smp.xi)
+        self.send("TruthVoltage", Left=applied[0], Right=applied[1])
+        self.send("TruthCurrent", Left=current[0], Right=current[1])
+
+    # -- frames in ----------------------------------------------------------------------------
+    def handle(self, msg) -> tuple[str, dict] | None:
+        """Decode and act on one frame; returns what it was (None for a bad frame)."""
+        try:
+            name, sig = wire.decode(msg)
+        except wire.WireError:
+            self.stats["bad_frames"] += 1
+            if msg.arbitration_id in (wire.frame_id("MotorCmdLeft"), wire.frame_id("MotorCmdRight")):
+                self.stats["bad_commands"] += 1
+                self.err["ErrBadCommand"] = 1
+            return None
+        if name in wire.MOTOR_CMD:
+            m = wire.MOTOR_CMD.index(name)
+            if sig["Counter"] == self.last_counter[m]:
+                # A repeated frame (a stuck sender) does not feed the watchdog.
+                self.stats["repeated_commands"] += 1
+                return name, sig
+            self.last_counter[m] = sig["Counter"]
+            self.cmd[m] = (sig["Mode"], wire.phys_to_q(sig["Setpoint"]), sig["StepIndex"])
+            c0, c1 = self.cmd
+            if c0 is not None and c1 is not None and c0[0] == c1[0] and c0[2] == c1[2]:
+                # A complete pair (both motors, one mode, one step) feeds the watchdog.
+                self.last_valid_step = self.k
+                self.last_valid_time = time.monotonic()
+        elif name == "HilControl":
+            self._last_runner_frame = time.monotonic()
+            if sig["Command"] == wire.CMD_STOP:
+                self._stop = True
+            elif sig["Command"] == wire.CMD_START and self.state == wire.PLANT_IDLE:
+                if sig["Clock"] != wire.CLOCKS[self.clock]:
+                    self.set_state(wire.PLANT_FAULT)
+                    raise RuntimeError(f"START for another clock ({sig['Clock']}); this plant runs {self.clock}")
+                self.start()
+        elif name == "Step":
+            self._last_runner_frame = time.monotonic()
+        return name, sig
+
+    def poll(self, timeout: float):
+        """Receive one frame (or time out), keeping the heartbeat and the guards going."""
+        self.heartbeat()
+        msg = self.bus.recv(timeout)
+        if msg is None:
+            self._guards()
+            return None
+        return self.handle(msg)
+
+    def _guards(self) -> None:
+        if os.getppid() != self._parent:
+            raise RuntimeError("parent process exited")
+        if self.clock == "lockstep" and time.monotonic() - self._last_runner_frame > self.idle_timeout:
+            raise RuntimeError(f"no frame from the runner for {self.idle_timeout:g} s")
+
+    # -- the period -----------------------------------------------------------------------------
+    def _fresh(self, k: int) -> bool:
+        tag = k & 0xFFFF
+        return all(c is not None and c[2] == tag for c in self.cmd) and self.cmd[0][0] == self.cmd[1][0]
+
+    def _watchdog_expired(self) -> bool:
+        if self.clock == "lockstep":
+            return self.k - self.last_valid_step >= self.watchdog_steps
+        return time.monotonic() - self.last_valid_time > self.watchdog_s
+
+    def advance(self) -> None:
+        """Step period k with the commands that answer feedback k (or the held ones)."""
+        k = self.k
+        late = not self._fresh(k)
+        if late:
+            self.stats["late_commands"] += 1
+            self.err["ErrLateCommand"] = 1
+        coast = self.cmd[0] is None or self.cmd[1] is None or self._watchdog_expired()
+        smp = sample(self.plant)
+        if coast:
+            if not self._coasting:
+                self.stats["watchdog_trips"] += 1
+            self._coasting = True
+            self.err["ErrWatchdog"] = 1
+            self.stats["coast_periods"] += 1
+            self.plant.step(0.0, 0.0)
+            self.set_state(wire.PLANT_COASTING)
+        else:
+            if self._coasting:
+                self._coasting = False
+                self.err["ErrWatchdog"] = 0
+                self.set_state(wire.PLANT_RUNNING)
+            mode = self.cmd[0][0]
+            drv = self.drivers.get(mode)
+            if drv is None:
+                drv = self.drivers[mode] = make_driver(mode, self.plant, self.sc.voltage_limit)
+            drv.step(from_q(self.cmd[0][1]), from_q(self.cmd[1][1]))
+        self.k = k + 1
+        # Feedback first: it is on the loop's critical path, the truth is for the record only.
+        if self.k < self.n:
+            self.publish_feedback()
+        self.publish_truth(k, smp, final=False, late=late)
+        if self.k >= self.n:
+            self.publish_truth(self.k, sample(self.plant), final=True, late=False)
+            self.set_state(wire.PLANT_DONE)
+
+    def start(self) -> None:
+        self.set_state(wire.PLANT_RUNNING)
+        self.last_valid_step = 0              # the watchdog starts with the run
+        self.last_valid_time = time.monotonic()
+        self._t0 = time.monotonic()
+        self.publish_feedback()
+
+    # -- main loops -----------------------------------------------------------------------------
+    def run(self) -> dict:
+        self.heartbeat(force=True)
+        if self.autostart:
+            self.start()
+        while not self._stop:
+            if self.state in (wire.PLANT_RUNNING, wire.PLANT_COASTING):
+                if self.clock == "lockstep":
+                    self._lockstep_period()
+                else:
+                    self._realtime_period()
+            else:
+                self.poll(0.02)
+        self.heartbeat(force=True)
+        return self.stats
+
+    def _lockstep_period(self) -> None:
+        while not self._stop:
+            got = self.poll(0.05)
+            if got is None or got[0] != "Step":
+                continue
+            idx = got[1]["StepIndex"]
+            if idx != self.k:
+                self.stats["out_of_order_steps"] += 1
+                continue
+            # The runner sends Step(k) once it saw both commands: they are normally here already.
+            deadline = time.monotonic() + self.command_wait
+            while not self._fresh(self.k) and not self._stop:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                self.poll(min(remaining, 0.05))
+            self.advance()
+            return
+
+    def _realtime_period(self) -> None:
+        due = self._t0 + (self.k + 1) * self.sc.ts
+        while not self._stop:
+            remaining = due - time.monotonic()
+            if remaining <= 0:
+                break
+            self.poll(remaining)
+        if self._stop:
+            return
+        lateness = time.monotonic() - due
+        self.stats["tick_lateness_ns"].append(int(lateness * 1e9))
+        if lateness > self.sc.ts:
+            self.stats["overruns"] += 1
+            self.err["ErrOverrun"] = 1
+        self.advance()
+
