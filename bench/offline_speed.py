@@ -1,6 +1,6 @@
 """How fast an offline 14 s ditch run goes, against real time and against the RK45 reference.
 
-    python bench/offline_speed.py [--controller pid] [--repeat 5]
+    python bench/offline_speed.py [--controller pid] [--estimator kalman|difference] [--repeat 5]
 
 Prints the median wall time of a whole offline run (firmware core + plant + sensors + record)
 and its real-time factor, then the fixed-step plant alone and scipy's RK45 (rtol 1e-3, the
@@ -13,7 +13,7 @@ import statistics
 import time
 
 from hil.offline import run_offline
-from hil.scenario import make_scenario
+from hil.scenario import ESTIMATORS, make_scenario
 from plant_emulator.model import DriveModel, Plant
 from plant_emulator.reference import integrate_reference
 
@@ -30,9 +30,10 @@ def timed(fn, repeat):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--controller", default="pid")
+    ap.add_argument("--estimator", default="kalman", choices=ESTIMATORS)
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args()
-    sc = make_scenario(args.controller)
+    sc = make_scenario(args.controller, estimator=args.estimator)
     duration = sc.n_steps * sc.ts
 
     t_run, rec = timed(lambda: run_offline(sc), args.repeat)
@@ -47,7 +48,7 @@ def main() -> None:
     t_fixed, plant = timed(fixed_step, args.repeat)
     t_ref, ref = timed(lambda: integrate_reference(DriveModel(sc.params, sc.terrain), volts, sc.ts),
                        max(1, args.repeat // 2))
-    print(f"offline {args.controller} run of {duration:g} s: {t_run * 1e3:.1f} ms median of {args.repeat}"
+    print(f"offline {args.controller} ({args.estimator} estimator) run of {duration:g} s: {t_run * 1e3:.1f} ms median of {args.repeat}"
           f" -> {duration / t_run:.0f}x faster than real time (target >= 500x)")
     print(f"plant alone, fixed step: {t_fixed * 1e3:.1f} ms; RK45 reference (rtol 1e-3): {t_ref * 1e3:.0f} ms"
           f" -> fixed step {t_ref / t_fixed:.0f}x faster (target >= 20x); whole run vs reference {t_ref / t_run:.0f}x")
