@@ -5,9 +5,13 @@ from __future__ import annotations
 import argparse
 import sys
 
-from . import commands
+from . import commands, hil_run
 
-COMMAND_MODULES = [commands]
+COMMAND_MODULES = [commands, hil_run]
+
+from tools import gains as _gains  # noqa: E402
+
+COMMAND_MODULES.append(_gains)
 
 
 class UserError(Exception):

@@ -1,0 +1,42 @@
+"""`python -m firmware`: the motor-board firmware emulator as a CAN bus process (see can_shell.py)."""
+from __future__ import annotations
+
+import sys
+
+from hil.bus import proc_main
+
+
+def build_parser():
+    import argparse
+
+    from hil.bus import add_bus_args, add_run_spec_args
+    p = argparse.ArgumentParser(
+        prog="python -m firmware",
+        description="X80 motor-board firmware emulator on a CAN bus: reads encoder and current "
+                    "feedback, runs the fixed-point controller, sends motor commands (hil/x80hil.dbc).")
+    add_bus_args(p, required=True)
+    add_run_spec_args(p)
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep: one step per feedback; realtime: fixed-rate loop at Ts")
+    p.add_argument("--autostart", action="store_true", help="start at once instead of on a START frame")
+    p.add_argument("--stale", type=float, default=None,
+                   help="seconds without fresh feedback before a fault (default 0.1 realtime, 1 lockstep)")
+    p.add_argument("--stats", default=None, help="write run statistics (JSON) here on exit")
+    return p
+
+
+def run(args, bus, sc) -> dict:
+    from firmware.can_shell import FirmwareShell
+    from hil import wire
+    wire.database()
+    shell = FirmwareShell(sc, bus, clock=args.clock, stale_s=args.stale, autostart=args.autostart)
+    return shell.run()
+
+
+def main(argv=None) -> int:
+    return proc_main("firmware", build_parser(), run, argv,
+                     filters=("HilControl", "EncoderFeedback", "CurrentFeedback", "PlantStatus"))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

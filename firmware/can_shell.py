@@ -1,0 +1,235 @@
+"""The firmware's CAN shell: feedback frames in, `FirmwareCore.step`, command frames out.
+
+The core stays pure (no I/O, no clock); this shell owns the bus, the clock and the statistics.
+
+Clocks:
+  lockstep  the loop is driven by the plant's feedback: when EncoderFeedback(k) and
+            CurrentFeedback(k) are both in, the core steps once and MotorCmdLeft/Right answer k.
+  realtime  a fixed-rate loop at Ts on the wall clock, released at t0 + Ts/2 + k*Ts (t0: the START
+            frame), half a period after the plant samples, so a command is due at the plant's
+            next tick: its deadline is release + Ts/2. Each release steps the core with the newest
+            complete feedback; a release that finishes after its deadline (or is skipped) is a
+            deadline miss. Period jitter is measured between releases.
+Stale feedback (no fresh feedback for 100 ms in real time, 1 s of wall time in lockstep): the
+shell stops driving, sends zero setpoints and its status says FAULT with ErrStaleFeedback, latched
+until the run ends.
+"""
+from __future__ import annotations
+
+import os
+import time
+
+from firmware.core import FirmwareCore
+from hil import wire
+
+HEARTBEAT_S = 0.1
+STALE_REALTIME_S = 0.1
+STALE_LOCKSTEP_S = 1.0
+IDLE_TIMEOUT_S = 60.0
+
+
+class FirmwareShell:
+    def __init__(self, sc, bus, clock: str = "lockstep", stale_s: float | None = None,
+                 heartbeat_s: float = HEARTBEAT_S, idle_timeout: float = IDLE_TIMEOUT_S,
+                 autostart: bool = False):
+        if clock not in wire.CLOCKS:
+            raise ValueError(f"unknown clock {clock!r}; choose from {', '.join(wire.CLOCKS)}")
+        self.sc, self.bus, self.clock = sc, bus, clock
+        self.ts = sc.ts
+        self.core = FirmwareCore(sc.firmware_config(), sc.controller)
+        self.stale_s = stale_s if stale_s is not None else (
+            STALE_REALTIME_S if clock == "realtime" else STALE_LOCKSTEP_S)
+        self.heartbeat_s, self.idle_timeout, self.autostart = heartbeat_s, idle_timeout, autostart
+        self.state = wire.FW_IDLE
+        self.err = {"ErrStaleFeedback": 0, "ErrDeadlineMiss": 0, "ErrBadFeedback": 0}
+        self.enc = self.cur = None           # (step index, (left, right))
+        self.last_used = -1                  # step index of the feedback last stepped on
+        self.last_feedback_time = 0.0
+        self.counters = [0, 0]
+        self.last_step_us = 0
+        self.stats = {"deadline_misses": 0, "stale_faults": 0, "bad_feedback": 0, "bad_frames": 0,
+                      "missed_feedback": 0, "steps": 0, "step_time_ns": [], "step_index": [],
+                      "release_lateness_ns": [], "period_ns": []}
+        self._hb_counter = 0
+        self._next_hb = 0.0
+        self._stop = False
+        self._next_zero = 0.0
+        self._parent = os.getppid()
+        self._last_runner_frame = time.monotonic()
+
+    # -- frames out ---------------------------------------------------------------------------
+    def send(self, name: str, **signals) -> None:
+        self.bus.send(wire.encode(name, **signals))
+
+    def heartbeat(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now < self._next_hb:
+            return
+        self._next_hb = now + self.heartbeat_s
+        self.send("FirmwareStatus", State=self.state, Counter=self._hb_counter,
+                  DeadlineMisses=min(self.stats["deadline_misses"], 65535),
+                  StepTimeUs=min(self.last_step_us, 65535),
+                  StepIndex=max(self.last_used, 0) & 0xFFFF, **self.err)
+        self._hb_counter = (self._hb_counter + 1) & 0xFF
+        self.err["ErrDeadlineMiss"] = 0
+        self.err["ErrBadFeedback"] = 0
+
+    def set_state(self, state: int) -> None:
+        if state != self.state:
+            self.state = state
+            self.heartbeat(force=True)
+
+    def send_commands(self, setpoints_q, step_index: int) -> None:
+        mode = self.core.mode
+        for m, name in enumerate(wire.MOTOR_CMD):
+            self.send(name, Setpoint=wire.q_to_phys(setpoints_q[m]), Mode=mode,
+                      Counter=self.counters[m], StepIndex=step_index & 0xFFFF)
+            self.counters[m] = (self.counters[m] + 1) & 0xFF
+
+    # -- frames in ----------------------------------------------------------------------------
+    def handle(self, msg) -> str | None:
+        try:
+            name, sig = wire.decode(msg)
+        except wire.WireError:
+            self.stats["bad_frames"] += 1
+            if msg.arbitration_id in (wire.frame_id("EncoderFeedback"), wire.frame_id("CurrentFeedback")):
+                self.stats["bad_feedback"] += 1
+                self.err["ErrBadFeedback"] = 1
+            return None
+        if name == "EncoderFeedback":
+            self.enc = (sig["StepIndex"], (sig["CountsLeft"], sig["CountsRight"]))
+        elif name == "CurrentFeedback":
+            self.cur = (sig["StepIndex"], (sig["AdcLeft"], sig["AdcRight"]))
+        elif name == "HilControl":
+            self._last_runner_frame = time.monotonic()
+            if sig["Command"] == wire.CMD_STOP:
+                self._stop = True
+            elif sig["Command"] == wire.CMD_START and self.state == wire.FW_IDLE:
+                if sig["Clock"] != wire.CLOCKS[self.clock]:
+                    self.set_state(wire.FW_FAULT)
+                    raise RuntimeError(f"START for another clock ({sig['Clock']}); this firmware runs {self.clock}")
+                self.start()
+        elif name == "PlantStatus":
+            if sig["State"] == wire.PLANT_DONE and self.state == wire.FW_RUNNING:
+                self.set_state(wire.FW_DONE)
+        return name
+
+    def poll(self, timeout: float) -> str | None:
+        self.heartbeat()
+        msg = self.bus.recv(timeout)
+        if msg is None:
+            if os.getppid() != self._parent:
+                raise RuntimeError("parent process exited")
+            if self.state == wire.FW_IDLE and time.monotonic() - self._last_runner_frame > self.idle_timeout:
+                raise RuntimeError(f"no START within {self.idle_timeout:g} s")
+            return None
+        return self.handle(msg)
+
+    # -- the control step -------------------------------------------------------------------------
+    def ready(self) -> int | None:
+        """Step index of complete feedback newer than the last one used, else None."""
+        if self.enc is None or self.cur is None or self.enc[0] != self.cur[0]:
+            return None
+        k = self.enc[0]
+        return k if k > self.last_used else None
+
+    def control(self, k: int) -> None:
+        t0 = time.perf_counter_ns()
+        cmd = self.core.step(self.enc[1], self.cur[1])
+        dt = time.perf_counter_ns() - t0
+        self.send_commands(cmd, k)
+        if k != self.last_used + 1:
+            self.stats["missed_feedback"] += max(0, k - self.last_used - 1)
+        self.last_used = k
+        self.last_feedback_time = time.monotonic()
+        self.last_step_us = dt // 1000
+        self.stats["steps"] += 1
+        self.stats["step_time_ns"].append(dt)
+        self.stats["step_index"].append(k)
+
+    def check_stale(self) -> bool:
+        if self.state != wire.FW_RUNNING:
+            return self.state == wire.FW_FAULT
+        if time.monotonic() - self.last_feedback_time > self.stale_s:
+            self.stats["stale_faults"] += 1
+            self.err["ErrStaleFeedback"] = 1
+            self.set_state(wire.FW_FAULT)
+            return True
+        return False
+
+    def start(self) -> None:
+        self.set_state(wire.FW_RUNNING)
+        self._t0 = time.monotonic()
+        self.last_feedback_time = self._t0
+
+    # -- main loops -----------------------------------------------------------------------------
+    def run(self) -> dict:
+        self.heartbeat(force=True)
+        if self.autostart:
+            self.start()
+        while not self._stop:
+            if self.state == wire.FW_IDLE or self.state == wire.FW_DONE:
+                self.poll(0.02)
+            elif self.clock == "lockstep":
+                self._lockstep()
+            else:
+                self._realtime()
+        self.heartbeat(force=True)
+        return self.stats
+
+    def _zero(self) -> None:
+        self.send_commands((0, 0), max(self.last_used, 0))
+
+    def _lockstep(self) -> None:
+        while not self._stop and self.state in (wire.FW_RUNNING, wire.FW_FAULT):
+            self.poll(0.02)
+            if self.state == wire.FW_FAULT:
+                if time.monotonic() >= self._next_zero:
+                    self._zero()
+                    self._next_zero = time.monotonic() + self.ts
+                continue
+            k = self.ready()
+            if k is not None:
+                self.control(k)
+            elif self.check_stale():
+                self._next_zero = 0.0
+
+    def _realtime(self) -> None:
+        ts = self.ts
+        j = 0
+        last_release = None
+        while not self._stop and self.state in (wire.FW_RUNNING, wire.FW_FAULT):
+            release = self._t0 + ts / 2 + j * ts
+            while not self._stop:
+                remaining = release - time.monotonic()
+                if remaining <= 0:
+                    break
+                self.poll(remaining)
+            if self._stop or self.state not in (wire.FW_RUNNING, wire.FW_FAULT):
+                return
+            woke = time.monotonic()
+            self.stats["release_lateness_ns"].append(int((woke - release) * 1e9))
+            if last_release is not None:
+                self.stats["period_ns"].append(int((woke - last_release) * 1e9))
+            last_release = woke
+            # Drain what arrived up to the release, without waiting.
+            while self.poll(0.0) is not None:
+                pass
+            if self.state == wire.FW_FAULT or self.check_stale():
+                self._zero()
+            else:
+                k = self.ready()
+                if k is not None:
+                    self.control(k)
+            done = time.monotonic()
+            if done > release + ts / 2:
+                self.stats["deadline_misses"] += 1
+                self.err["ErrDeadlineMiss"] = 1
+            # Skip releases that already passed (each one is a miss).
+            nxt = j + 1
+            behind = int((done - (self._t0 + ts / 2)) // ts) + 1
+            if behind > nxt:
+                self.stats["deadline_misses"] += behind - nxt
+                self.err["ErrDeadlineMiss"] = 1
+                nxt = behind
+            j = nxt

@@ -1,0 +1,352 @@
+"""HIL runs: plant and firmware as separate processes over a CAN bus (python-can-remote server on
+127.0.0.1 by default, SocketCAN vcan0 where it exists)."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import can
+import cantools
+import numpy as np
+import pytest
+
+from hil import wire
+from hil.bus import BusConfig, RunSpec, port_open
+from hil.hil_run import HilError, run_hil
+from hil.offline import run_offline
+from hil.record import MOTOR_COLUMNS, SHARED_COLUMNS
+from plant_emulator.sensors import Sensors
+
+from conftest import VCAN, child_pids, processes_matching, wait_gone
+
+pytestmark = pytest.mark.hil
+
+
+def _port(res) -> int:
+    return int(res.hil["bus"]["channel"].rstrip("/").rsplit(":", 1)[1])
+
+
+def _assert_same_record(a, b):
+    """The truth frames are float32: the record agrees to float32 precision; the time, the slope
+    and (voltage mode: Q16 values) the applied voltages exactly."""
+    for c in SHARED_COLUMNS:
+        np.testing.assert_allclose(a.shared[c], b.shared[c], rtol=2e-7, atol=1e-9, err_msg=c)
+    for c in MOTOR_COLUMNS:
+        np.testing.assert_allclose(a.motor[c], b.motor[c], rtol=2e-7, atol=1e-9, err_msg=c)
+    assert np.array_equal(a.shared["t"], b.shared["t"])
+    assert a.meta["final_s_m"] == pytest.approx(b.meta["final_s_m"], rel=1e-7)
+
+
+def _loop_frames(log_path):
+    """Feedback and commands per step index, from a log."""
+    enc, adc, cmd = {}, {}, {}
+    with can.LogReader(str(log_path)) as reader:
+        for msg in reader:
+            name, sig = wire.decode(msg)
+            if name == "EncoderFeedback":
+                enc[sig["StepIndex"]] = (sig["CountsLeft"], sig["CountsRight"])
+            elif name == "CurrentFeedback":
+                adc[sig["StepIndex"]] = (sig["AdcLeft"], sig["AdcRight"])
+            elif name in wire.MOTOR_CMD:
+                cmd.setdefault(sig["StepIndex"], [None, None])[wire.MOTOR_CMD.index(name)] = sig["Setpoint"]
+    return enc, adc, cmd
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("controller", ["pid", "open-loop"])
+def test_lockstep_hil_equals_offline(controller, bus_server, tmp_path):
+    spec = RunSpec(controller, seed=3)
+    sc = spec.scenario()
+    res = run_hil(spec, "lockstep", bus_server.config, workdir=tmp_path)
+    off = run_offline(sc)
+    h, o = res.record.metrics(), off.metrics()
+    assert h["crossed"] == o["crossed"]
+    assert h["energy_j"] == pytest.approx(o["energy_j"], rel=1e-6)      # issue: within 1 %
+    _assert_same_record(res.record, off)
+    # The closed loop itself is the offline one bit for bit: every sensor reading the plant
+    # process sent and every setpoint the firmware process sent.
+    enc, adc, cmd = _loop_frames(res.log_path)
+    replay = Sensors(sc.params, sc.seed)
+    mean_current = (0.0, 0.0)
+    for k in range(sc.n_steps):
+        assert enc[k] == replay.read(off.shared["s"][k], mean_current)[0], k
+        mean_current = (off.motor["i_a"][k, 0], off.motor["i_a"][k, 1])
+    replay = Sensors(sc.params, sc.seed)
+    mean_current = (0.0, 0.0)
+    for k in range(sc.n_steps):
+        assert adc[k] == replay.read(off.shared["s"][k], mean_current)[1], k
+        mean_current = (off.motor["i_a"][k, 0], off.motor["i_a"][k, 1])
+        assert cmd[k] == [off.motor["v_a"][k, 0], off.motor["v_a"][k, 1]], k    # voltage mode
+    assert res.hil["lost_total"] == 0 and res.hil["out_of_order_total"] == 0
+    assert res.hil["late_command_periods"] == 0 and res.hil["coasting_periods"] == 0
+    assert res.hil["frames"]["Step"] == sc.n_steps
+    assert res.hil["exit_codes"] == {"plant_emulator": 0, "firmware": 0}
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("fmt", ["blf", "asc", "log"])
+def test_log_opens_with_python_can_and_decodes_with_cantools(fmt, bus_server, tmp_path):
+    res = run_hil(RunSpec("pid", duration=2.0), "lockstep", bus_server.config, log_format=fmt,
+                  workdir=tmp_path)
+    assert res.log_path.suffix == f".{fmt}"
+    db = cantools.database.load_file(str(wire.dbc_path()))
+    counts = {}
+    with can.LogReader(str(res.log_path)) as reader:
+        for msg in reader:
+            m = db.get_message_by_frame_id(msg.arbitration_id)
+            db.decode_message(msg.arbitration_id, msg.data)
+            counts[m.name] = counts.get(m.name, 0) + 1
+    assert counts == res.counted                  # every frame the runner counted, nothing else
+    assert res.hil["log_has_every_counted_frame"]
+    # python-can's own tool reads it too.
+    out = subprocess.run([sys.executable, "-m", "can.logconvert", str(res.log_path),
+                          str(tmp_path / "copy.log")], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert sum(1 for _ in can.LogReader(str(tmp_path / "copy.log"))) == sum(counts.values())
+
+
+@pytest.mark.timeout(120)
+def test_realtime_run_on_the_wall_clock(bus_server, tmp_path):
+    spec = RunSpec("pid", duration=2.0)
+    res = run_hil(spec, "realtime", bus_server.config, workdir=tmp_path)
+    h = res.hil
+    assert h["clock"] == "realtime" and 1.9 < h["wall_time_s"] < 3.0
+    fw = h["firmware"]
+    assert fw["steps"] > 90 and fw["period_jitter_us"]["n"] >= 99
+    assert fw["step_time_us"]["p50"] > 0 and fw["deadline_misses"] is not None
+    assert h["plant"]["tick_lateness_us"]["n"] == 100
+    assert h["lost_total"] == 0
+    off = run_offline(spec.scenario()).metrics()
+    if h["late_command_periods"] == 0:          # every command in time: the offline run exactly
+        assert res.record.metrics()["energy_j"] == pytest.approx(off["energy_j"], rel=1e-6)
+    else:
+        assert res.record.metrics()["energy_j"] == pytest.approx(off["energy_j"], rel=0.05)
+
+
+@pytest.mark.timeout(120)
+def test_run_with_own_server_leaves_nothing_behind(tmp_path):
+    before = set(child_pids())
+    res = run_hil(RunSpec("open-loop", duration=1.0), "lockstep", workdir=tmp_path)
+    assert res.record.n == 50
+    assert not port_open(_port(res))
+    assert not wait_gone(set(child_pids()) - before)
+
+
+@pytest.mark.timeout(120)
+def test_killed_firmware_fails_the_run_and_leaves_nothing_behind(tmp_path):
+    before = set(child_pids())
+    seen = {}
+
+    def started(children):
+        seen["children"] = children
+
+    def kill_firmware_mid_run(k, n):
+        if k >= n // 5 and "killed" not in seen:
+            fw = next(c for c in seen["children"] if c.name == "firmware")
+            os.kill(fw.proc.pid, signal.SIGKILL)
+            seen["killed"] = k
+
+    with pytest.raises(HilError, match="firmware process exited with code -9"):
+        run_hil(RunSpec("pid"), "lockstep", workdir=tmp_path, on_started=started,
+                progress=kill_firmware_mid_run)
+    assert seen["killed"] < 700
+    assert not wait_gone([c.proc.pid for c in seen["children"]])
+    assert not wait_gone(set(child_pids()) - before)
+
+
+class Tap:
+    """The test's side of the bus: every decoded frame kept in order, waits on predicates."""
+
+    def __init__(self, bus):
+        self.bus, self.frames = bus, []
+
+    def wait(self, pred, timeout):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            msg = self.bus.recv(0.05)
+            if msg is None:
+                continue
+            try:
+                name, sig = wire.decode(msg)
+            except wire.WireError:
+                continue
+            self.frames.append((name, sig))
+            if pred(name, sig):
+                return name, sig
+        raise AssertionError("timed out waiting for a frame")
+
+    def truth(self) -> dict:
+        groups, cur = {}, None
+        for name, sig in self.frames:
+            if name == "TruthIndex":
+                cur = groups.setdefault(sig["StepIndex"], dict(sig))
+            if name in wire.TRUTH_VALUES and cur is not None:
+                for s, key in wire.TRUTH_VALUES[name]:
+                    cur[key] = sig[s]
+        return groups
+
+
+def _send(bus, name, **sig):
+    bus.send(wire.encode(name, **sig))
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("failure", ["silent", "stuck"])
+def test_watchdog_lockstep_plant_coasts_when_commands_stop(failure, bus_client, bus_process):
+    """silent: no more command frames; stuck: the same frame again and again (counter frozen)."""
+    proc = bus_process("plant_emulator", "--controller", "open-loop", "--clock", "lockstep",
+                       "--command-wait", "0.02")
+    tap = Tap(bus_client)
+    tap.wait(lambda n, s: n == "PlantStatus" and s["State"] == wire.PLANT_IDLE, 30)
+    _send(bus_client, "HilControl", Command=wire.CMD_START, Clock=wire.CLOCK_LOCKSTEP, Counter=0)
+    for k in range(20):
+        tap.wait(lambda n, s: n == "CurrentFeedback" and s["StepIndex"] == k, 5)
+        if k < 8 or failure == "stuck":         # a firmware for 8 periods, then it fails
+            for m, name in enumerate(wire.MOTOR_CMD):
+                _send(bus_client, name, Setpoint=3.0, Mode=0, Counter=min(k, 7), StepIndex=min(k, 7))
+        _send(bus_client, "Step", StepIndex=k, Counter=k)
+    tap.wait(lambda n, s: n == "TruthCurrent" and tap.truth().get(19, {}).get("ia_r") is not None, 10)
+    groups = tap.truth()
+    _send(bus_client, "HilControl", Command=wire.CMD_STOP, Clock=0, Counter=1)
+    va = [groups[k]["va_l"] for k in range(20)]
+    coast = [groups[k]["Coasting"] for k in range(20)]
+    # The last command came with period 7 (t = 140 ms); 100 ms later, at period 12, it coasts.
+    assert va[:12] == [3.0] * 12 and coast[:12] == [0] * 12
+    assert va[12:] == [0.0] * 8 and coast[12:] == [1] * 8
+    assert [groups[k]["LateCommand"] for k in range(8, 20)] == [1] * 12
+    assert proc.wait(10) == 0
+
+
+@pytest.mark.timeout(60)
+def test_watchdog_realtime_and_status_says_so(bus_client, bus_process):
+    bus_process("plant_emulator", "--controller", "open-loop", "--clock", "realtime", "--duration", "3")
+    tap = Tap(bus_client)
+    tap.wait(lambda n, s: n == "PlantStatus" and s["State"] == wire.PLANT_IDLE, 30)
+    _send(bus_client, "HilControl", Command=wire.CMD_START, Clock=wire.CLOCK_REALTIME, Counter=0)
+    t_end = time.monotonic() + 0.5
+    k = 0
+    while time.monotonic() < t_end:             # answer every feedback for 0.5 s
+        _, sig = tap.wait(lambda n, s: n == "CurrentFeedback", 2)
+        k = sig["StepIndex"]
+        for name in wire.MOTOR_CMD:
+            _send(bus_client, name, Setpoint=2.0, Mode=0, Counter=k & 0xFF, StepIndex=k)
+    t_last = time.monotonic()
+    _, st = tap.wait(lambda n, s: n == "PlantStatus" and s["State"] == wire.PLANT_COASTING, 2)
+    dt = time.monotonic() - t_last
+    assert st["ErrWatchdog"] == 1 and st["WatchdogTrips"] == 1
+    assert 0.1 <= dt < 0.3, dt                  # 100 ms of silence, then the next period coasts
+    _send(bus_client, "HilControl", Command=wire.CMD_STOP, Clock=1, Counter=1)
+
+
+@pytest.mark.timeout(60)
+def test_firmware_stops_driving_on_stale_feedback(bus_client, bus_process):
+    bus_process("firmware", "--controller", "pid", "--clock", "lockstep", "--stale", "0.3")
+    tap = Tap(bus_client)
+    tap.wait(lambda n, s: n == "FirmwareStatus" and s["State"] == wire.FW_IDLE, 30)
+    _send(bus_client, "HilControl", Command=wire.CMD_START, Clock=wire.CLOCK_LOCKSTEP, Counter=0)
+    for k in range(5):
+        _send(bus_client, "EncoderFeedback", CountsLeft=k, CountsRight=k, StepIndex=k)
+        _send(bus_client, "CurrentFeedback", AdcLeft=10, AdcRight=10, StepIndex=k)
+        _, cmd = tap.wait(lambda n, s: n == "MotorCmdRight" and s["StepIndex"] == k, 5)
+        assert cmd["Setpoint"] != 0.0            # PID drives
+    t0 = time.monotonic()
+    _, st = tap.wait(lambda n, s: n == "FirmwareStatus" and s["State"] == wire.FW_FAULT, 3)
+    assert st["ErrStaleFeedback"] == 1 and time.monotonic() - t0 >= 0.2
+    _, cmd = tap.wait(lambda n, s: n == "MotorCmdLeft", 2)
+    assert cmd["Setpoint"] == 0.0
+    _send(bus_client, "HilControl", Command=wire.CMD_STOP, Clock=0, Counter=1)
+
+
+def _x80hil(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True, text=True, **kw)
+
+
+@pytest.mark.timeout(120)
+def test_cli_hil_writes_every_file(tmp_path):
+    out = tmp_path / "run"
+    r = _x80hil("hil", "--controller", "open-loop", "--duration", "2", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["figure.png", "hil.blf", "hil.json", "run.json",
+                                                      "timeseries.csv"]
+    h = json.loads((out / "hil.json").read_text())
+    assert h["frames"]["MotorCmdLeft"] == 100 and h["lost_total"] == 0
+    run = json.loads((out / "run.json").read_text())
+    assert run["transport"] == "can" and run["clock"] == "lockstep"
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("args, words", [
+    (["hil", "--controller", "nope"], "unknown controller"),
+    (["hil", "--controller", "pid", "--bus-kwargs", "{bad"], "--bus-kwargs: not valid JSON"),
+    (["hil", "--controller", "pid", "--bus-kwargs", "[1]"], "--bus-kwargs: expected a JSON object"),
+    (["hil", "--controller", "pid", "-i", "udp_multicast", "-c", "239.0.0.1"], "not allowed"),
+    (["hil", "--controller", "pid", "-c", "vcan0"], "without -i"),
+    (["hil", "--controller", "pid", "-i", "virtual", "-c", "x"], "inside one process"),
+    (["hil", "--controller", "pid", "--clock", "realtime", "-i", "nosuchbus", "-c", "x"], "unknown python-can interface"),
+    (["hil", "--controller", "pid", "--out-missing-parent"], "does not exist"),
+    (["demo", "--terrain", "/nonexistent.json"], "terrain"),
+])
+def test_bad_input_one_line_no_output(args, words, tmp_path):
+    if "--out-missing-parent" in args:
+        args = [a for a in args if a != "--out-missing-parent"] + ["--out", str(tmp_path / "no" / "out")]
+    elif "--out" not in args:
+        args = args + ["--out", str(tmp_path / "out")]
+    before = set(child_pids())
+    r = _x80hil(*args)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0], r.stderr
+    assert not any(tmp_path.iterdir())          # no output, not even a temporary folder
+    assert set(child_pids()) <= before
+
+
+@pytest.mark.timeout(60)
+def test_ctrl_c_stops_everything(tmp_path):
+    marker = "987654321"                        # a seed nobody else uses: finds our processes
+    proc = subprocess.Popen([sys.executable, "-m", "hil.cli", "hil", "--controller", "pid",
+                             "--clock", "realtime", "--seed", marker, "--out", str(tmp_path / "o")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and len(processes_matching("--seed", marker, "-m")) < 3:
+        time.sleep(0.1)
+    time.sleep(1.5)                              # into the run
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=20)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+    assert not wait_gone(processes_matching("--seed", marker))
+    assert not wait_gone(processes_matching("can_remote", f"x80hil-{proc.pid}-"))
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.vcan
+@pytest.mark.timeout(120)
+def test_lockstep_on_vcan_equals_offline(tmp_path):
+    assert VCAN.exists()
+    spec = RunSpec("pid", seed=1)
+    res = run_hil(spec, "lockstep", BusConfig("socketcan", "vcan0"), workdir=tmp_path)
+    _assert_same_record(res.record, run_offline(spec.scenario()))
+
+
+@pytest.mark.timeout(300)
+def test_demo_prints_the_table_of_every_controller(tmp_path):
+    from firmware.core import CONTROLLERS
+    from hil.compare import ENTRIES
+    labels = [e.label for e in ENTRIES if e.controller in CONTROLLERS]
+    out = tmp_path / "demo"
+    r = _x80hil("demo", "--duration", "1", "--check-offline", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "HIL runs (lockstep" in r.stdout
+    for label in labels:
+        assert f"| {label} |" in r.stdout
+        for name in ("run.json", "timeseries.csv", "figure.png", "hil.json", "hil.blf"):
+            assert (out / label / name).is_file()
+    rows = json.loads((out / "compare.json").read_text())["rows"]
+    for row in rows:       # lockstep over the bus = offline
+        assert row["energy_j"] == pytest.approx(row["offline_energy_j"], rel=1e-6)
+        assert row["crossed"] == row["offline_crossed"]
+    assert (out / "overlay.png").is_file() and (out / "compare.md").is_file()
