@@ -20,7 +20,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hil.bus import BusServer, RunSpec, add_bus_args, config_from_args  # noqa: E402
+from hil.bus import BusServer, add_bus_args, config_from_args  # noqa: E402
+from hil.options import RunSpec  # noqa: E402
 from hil.hil_run import run_hil  # noqa: E402
 
 

@@ -217,89 +217,14 @@ class BusServer:
         self.stop()
 
 
-# -- what a bus process is started with ------------------------------------------------------
-@dataclass(frozen=True)
-class RunSpec:
-    """The scenario of a run as command-line options, so the runner, the plant process and the
-    firmware process build the same `hil.scenario.Scenario` from the same words."""
-    controller: str
-    terrain: str = "ditch"
-    params: str | None = None
-    seed: int = 0
-    duration: float | None = None
-    speed_ref: float | None = None
-    options: dict = field(default_factory=dict)   # further Scenario fields (hil.compare ENTRIES)
-    overrides: dict = field(default_factory=dict)  # robot parameter overrides (--set KEY=VALUE)
-
-    def cli_args(self) -> list[str]:
-        args = ["--controller", self.controller, "--terrain", self.terrain, "--seed", str(self.seed)]
-        if self.params is not None:
-            args += ["--params", self.params]
-        if self.duration is not None:
-            args += ["--duration", repr(self.duration)]
-        if self.speed_ref is not None:
-            args += ["--speed-ref", repr(self.speed_ref)]
-        if self.options:
-            args += ["--options", json.dumps(self.options)]
-        for key, value in self.overrides.items():
-            args += ["--set", f"{key}={value!r}"]
-        return args
-
-    def scenario(self):
-        from hil.scenario import make_scenario   # noqa: PLC0415 - keep `import hil.bus` light
-        from plant_emulator.params import ParamsError
-        from plant_emulator.terrain import TerrainError
-        from firmware.core import CONTROLLERS
-        if self.controller not in CONTROLLERS:
-            raise ValueError(f"unknown controller {self.controller!r}; choose from {', '.join(CONTROLLERS)}")
-        try:
-            # An entry's own options win over the command line's (named tunings), as in compare.
-            return make_scenario(self.controller, terrain=self.terrain, params=self.params,
-                                 overrides=dict(self.overrides) or None, seed=self.seed,
-                                 **{"duration": self.duration, "speed_ref": self.speed_ref,
-                                    **self.options})
-        except (ParamsError, TerrainError) as exc:
-            raise ValueError(str(exc)) from None
-        except TypeError as exc:
-            raise ValueError(f"--options: {exc}") from None
-
-
+# -- the bus processes' command line -------------------------------------------------------
 def add_run_spec_args(p) -> None:
+    """--controller, the scenario options and --options: what a bus process is started with."""
+    from .options import add_scenario_args   # noqa: PLC0415
     p.add_argument("--controller", required=True, help="firmware controller (firmware.core.CONTROLLERS)")
-    p.add_argument("--terrain", default="ditch", help="built-in terrain name (ditch) or a JSON terrain file")
-    p.add_argument("--params", default=None, help="robot parameter file (default: the built-in X80 set)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random source (default 0)")
-    p.add_argument("--duration", type=float, default=None, help="seconds to run (default 14)")
-    p.add_argument("--speed-ref", type=float, default=None, help="ground speed setpoint, m/s")
-    add_set_arg(p)
+    add_scenario_args(p)
     p.add_argument("--options", default=None, metavar="JSON",
                    help="further Scenario fields as a JSON object, e.g. '{\"open_loop_voltage\": 3.5}'")
-
-
-def add_set_arg(p) -> None:
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one robot parameter, e.g. --set mass=4.0 (repeatable)")
-
-
-def parse_set(assignments) -> dict:
-    from plant_emulator.params import ParamsError, parse_overrides  # noqa: PLC0415
-    try:
-        return parse_overrides(list(assignments or []))
-    except ParamsError as exc:
-        raise BusConfigError(str(exc)) from None
-
-
-def run_spec_from_args(args) -> RunSpec:
-    options = {}
-    if getattr(args, "options", None):
-        try:
-            options = json.loads(args.options)
-        except json.JSONDecodeError as exc:
-            raise BusConfigError(f"--options: not valid JSON ({exc.msg})") from None
-        if not isinstance(options, dict):
-            raise BusConfigError("--options: expected a JSON object")
-    return RunSpec(args.controller, args.terrain, args.params, args.seed, args.duration,
-                   args.speed_ref, options, parse_set(getattr(args, "set", None)))
 
 
 def _raise_interrupt(signum, frame):
@@ -311,10 +236,10 @@ def proc_main(prog: str, parser, run, argv=None, filters=()) -> int:
     filters on a remote bus), call `run(args, bus, scenario) -> stats`, write --stats, close.
     Exit 0 done, 1 run failed, 2 bad input, 130/143 interrupted/terminated."""
     from hil import wire   # noqa: PLC0415
+    from hil.options import run_spec_from_args   # noqa: PLC0415
     args = parser.parse_args(argv)
     try:
-        spec = run_spec_from_args(args)
-        sc = spec.scenario()
+        sc = run_spec_from_args(args).scenario()
         cfg = config_from_args(args)
         if cfg is None:
             raise BusConfigError("needs -i/--interface and -c/--channel")

@@ -7,13 +7,11 @@ from functools import partial
 from pathlib import Path
 
 from firmware.core import CONTROLLERS
-from plant_emulator.params import ParamsError, parse_overrides
-from plant_emulator.terrain import TerrainError
 
 from . import compare as cmp
 from .offline import run_offline
 from .record import RunRecord, write_json, write_outputs
-from .scenario import DEFAULT_DURATION, DEFAULT_SPEED_REF, ESTIMATORS, make_scenario
+from .options import add_scenario_args, run_spec_from_args
 
 
 def plot_run(rec, path) -> None:
@@ -25,20 +23,6 @@ def plot_run(rec, path) -> None:
 def plot_overlay(records, path) -> None:
     from .figures import plot_overlay as draw   # noqa: PLC0415
     draw(records, path)
-
-
-def add_scenario_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--terrain", default="ditch", help="built-in terrain name (ditch) or a JSON terrain file")
-    p.add_argument("--params", default=None, help="robot parameter file (default: the built-in X80 set)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one robot parameter, e.g. --set mass=4.0 (repeatable)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every random source (default 0)")
-    p.add_argument("--duration", type=float, default=None, help=f"seconds to run (default {DEFAULT_DURATION:g})")
-    p.add_argument("--speed-ref", type=float, default=None,
-                   help=f"ground speed setpoint in m/s (default {DEFAULT_SPEED_REF:g})")
-    p.add_argument("--estimator", default=None, choices=ESTIMATORS,
-                   help="firmware speed/current estimator: the Kalman filter (default) or the raw "
-                        "encoder count difference per period")
 
 
 def add_parsers(sub) -> None:
@@ -59,17 +43,9 @@ def add_parsers(sub) -> None:
     p.set_defaults(func=cmd_compare)
 
 
-def scenario_from_args(args, controller: str, **extra):
-    if controller not in CONTROLLERS:
-        raise ValueError(f"unknown controller {controller!r}; choose from {', '.join(CONTROLLERS)}")
-    try:
-        return make_scenario(controller, terrain=args.terrain, params=args.params,
-                             overrides=parse_overrides(args.set), seed=args.seed,
-                             **{"duration": args.duration, "speed_ref": args.speed_ref,
-                                "estimator": args.estimator,
-                                **extra})   # a compare entry's own options win (named tunings)
-    except (ParamsError, TerrainError) as exc:
-        raise ValueError(str(exc)) from None
+def scenario_from_args(args, controller: str, **options):
+    """The scenario of the command line; a compare entry's own options win (named tunings)."""
+    return run_spec_from_args(args, controller, options).scenario()
 
 
 def run_files(rec: RunRecord) -> dict:
@@ -79,7 +55,8 @@ def run_files(rec: RunRecord) -> dict:
 
 
 def cmd_sim(args) -> int:
-    sc = scenario_from_args(args, args.controller, open_loop_voltage=args.voltage)
+    sc = scenario_from_args(args, args.controller,
+                            **({} if args.voltage is None else {"open_loop_voltage": args.voltage}))
     rec = run_offline(sc)
     write_outputs(args.out, run_files(rec))
     m = rec.metrics()

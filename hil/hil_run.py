@@ -37,8 +37,9 @@ from plant_emulator.observe import Sample
 
 from . import compare as cmp
 from . import wire
-from .bus import (BusConfig, BusConfigError, BusServer, RunSpec, add_bus_args, add_set_arg,
-                  config_from_args, open_bus, parse_set, shutdown_bus, stop_process)
+from .bus import (BusConfig, BusConfigError, BusServer, add_bus_args, config_from_args, open_bus,
+                  shutdown_bus, stop_process)
+from .options import RunSpec, add_scenario_args, run_spec_from_args
 from .offline import fill_row, run_meta, run_offline
 from .record import RunRecord, write_json, write_outputs
 
@@ -515,19 +516,11 @@ def _common_args(p) -> None:
     add_bus_args(p)
     p.add_argument("--log-format", choices=LOG_FORMATS, default="blf",
                    help="python-can log format of the frame log (default blf)")
-    p.add_argument("--terrain", default="ditch", help="built-in terrain name (ditch) or a JSON terrain file")
-    p.add_argument("--params", default=None, help="robot parameter file (default: the built-in X80 set)")
-    add_set_arg(p)
-    p.add_argument("--seed", type=int, default=0, help="seed of every random source (default 0)")
-    p.add_argument("--duration", type=float, default=None, help="seconds to run (default 14)")
-    p.add_argument("--speed-ref", type=float, default=None, help="ground speed setpoint in m/s")
+    add_scenario_args(p)
 
 
 def _spec(args, controller: str, options: dict | None = None) -> RunSpec:
-    if controller not in CONTROLLERS:
-        raise ValueError(f"unknown controller {controller!r}; choose from {', '.join(CONTROLLERS)}")
-    spec = RunSpec(controller, args.terrain, args.params, args.seed, args.duration, args.speed_ref,
-                   dict(options or {}), parse_set(args.set))
+    spec = run_spec_from_args(args, controller, options or {})
     spec.scenario()     # validate now: a bad terrain or parameter file is one line, before any run
     return spec
 

@@ -7,16 +7,14 @@ from functools import lru_cache
 from firmware.core import FirmwareConfig
 from plant_emulator.params import RobotParams, load_params
 from plant_emulator.terrain import Terrain, load_terrain
+
+from .options import DEFAULT_DURATION, DEFAULT_SPEED_REF, ESTIMATORS
 from tools import mpc_qp  # noqa: F401  (registers the host-side "mpc-qp" controller)
 from tools.gains import firmware_fields
 from tools.kalman_design import design as design_kalman
 
 # The paper: a 14 s run sampled at Ts = 20 ms.
 DEFAULT_TS = 0.02
-DEFAULT_DURATION = 14.0
-# The paper does not give its speed setpoint. 0.35 m/s crosses the 4.3 m ditch well within the
-# 14 s at the paper's PID gains (the level sections at the setpoint, the uphill somewhat slower).
-DEFAULT_SPEED_REF = 0.35
 DEFAULT_OPEN_LOOP_VOLTAGE = 3.0
 # The predictive controllers (gain tables, tools/gains.py) and their voltage range, eq 13.
 PREDICTIVE = ("dmc-voltage", "dmc-current", "mpc-qp")
@@ -57,9 +55,6 @@ class Scenario:
             current_limit=p.current_adc_full_scale / p.current_adc_counts_per_amp,
             **(firmware_fields(p, self.terrain, self.controller, self.ts, self.controller_options)
                if self.controller in PREDICTIVE else {}))
-
-
-ESTIMATORS = ("kalman", "difference")
 
 
 @lru_cache(maxsize=8)

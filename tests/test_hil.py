@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from hil import wire
-from hil.bus import BusConfig, RunSpec, port_open
+from hil.bus import BusConfig, port_open
+from hil.options import RunSpec
 from hil.hil_run import HilError, run_hil
 from hil.offline import run_offline
 from hil.record import MOTOR_COLUMNS, SHARED_COLUMNS
