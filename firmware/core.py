@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .encoder import EncoderOdometry
+from .encoder import EncoderOdometry, counter_delta
 from .fixedpoint import clamp, to_q
 from .kalman import KalmanQ16
 from .pid import PidQ16
@@ -111,15 +111,28 @@ class FirmwareCore:
         self.current_q = [0, 0]
         self.command_q = [0, 0]
 
-    def step(self, counts: tuple[int, int], adc: tuple[int, int]) -> list[int]:
-        """One control period: sensor readings in, the two setpoints (Q16, unit by `mode`) out."""
+    def step(self, counts: tuple[int, int], adc: tuple[int, int], periods: int = 1) -> list[int]:
+        """One control period: sensor readings in, the two setpoints (Q16, unit by `mode`) out.
+        `periods` is the number of control periods since the previous step: more than one when
+        feedback frames were lost, and the estimators then account for the time that passed."""
+        if periods < 1:
+            raise ValueError(f"periods must be >= 1, got {periods}")
         if self.kalman is not None:
-            for m in (0, 1):   # command_q still holds the voltage applied over the last period
-                self.speed_q[m], self.current_q[m] = self.kalman[m].update(counts[m], adc[m], self.command_q[m])
+            for m in (0, 1):   # command_q still holds the voltage applied since the last step
+                kf = self.kalman[m]
+                if periods > 1 and kf.last is not None:
+                    # The lost periods: the counter's advance shared out evenly, the same ADC
+                    # reading, the command held.
+                    start = kf.last
+                    delta = counter_delta(counts[m], start, self.config.encoder_modulus)
+                    for i in range(1, periods):
+                        kf.update((start + delta * i // periods) % self.config.encoder_modulus,
+                                  adc[m], self.command_q[m])
+                self.speed_q[m], self.current_q[m] = kf.update(counts[m], adc[m], self.command_q[m])
             wheels = self.kalman
         else:
             for m in (0, 1):
-                self.speed_q[m] = self.odometry[m].update(counts[m])
+                self.speed_q[m] = self.odometry[m].update(counts[m], periods)
                 magnitude = adc[m] * self.amps_per_count_q
                 self.current_q[m] = -magnitude if self.command_q[m] < 0 else magnitude
             wheels = self.odometry

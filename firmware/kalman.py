@@ -66,6 +66,7 @@ int32 result is saturated.
 """
 from __future__ import annotations
 
+from .encoder import counter_delta
 from .fixedpoint import INT32_MAX, INT32_MIN
 
 FORMAT = "x80hil-kalman-1"
@@ -104,7 +105,6 @@ class KalmanQ16:
         if modulus < 256 or modulus & (modulus - 1):
             raise ValueError(f"Kalman constants: encoder_modulus {modulus} must be a power of two >= 256")
         self.modulus = modulus
-        self.half = modulus // 2
         self.full_scale = constants["adc_full_scale"]
         self.apc = constants["amps_per_count_q32"]
         self.off = constants["adc_offset_q32"]
@@ -139,7 +139,7 @@ class KalmanQ16:
             self.u2 = u_prev_q
             self.current = 0
             return 0, 0
-        delta = (raw_count - self.last + self.half) % self.modulus - self.half
+        delta = counter_delta(raw_count, self.last, self.modulus)
         self.last = raw_count
         self.total += delta
         pw, pd, pu, ww, wd, wu, cu1, cu2, cp, cw, lam = self.model
