@@ -14,7 +14,6 @@ Prints (all measured here, now):
 from __future__ import annotations
 
 import argparse
-import math
 import subprocess
 import sys
 import tempfile
@@ -34,7 +33,7 @@ from tools.mpc_qp import MpcQp
 def inputs(sc, n: int):
     """A drive across the ditch at the speed setpoint: (wheel speed Q16, current Q16, distance)."""
     p = sc.params
-    counts_per_m = p.encoder_counts_per_rev / (2 * math.pi * p.wheel_radius)
+    counts_per_m = p.counts_per_meter
     rng = np.random.default_rng(0)
     rows = []
     for k in range(n):

@@ -3,25 +3,17 @@ from __future__ import annotations
 
 import sys
 
-from hil.bus import proc_main
+from hil.bus import proc_main, process_parser
 
 
 def build_parser():
-    import argparse
-
-    from hil.bus import add_bus_args, add_run_spec_args
-    p = argparse.ArgumentParser(
-        prog="python -m firmware",
-        description="X80 motor-board firmware emulator on a CAN bus: reads encoder and current "
-                    "feedback, runs the fixed-point controller, sends motor commands (hil/x80hil.dbc).")
-    add_bus_args(p, required=True)
-    add_run_spec_args(p)
-    p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
-                   help="lockstep: one step per feedback; realtime: fixed-rate loop at Ts")
-    p.add_argument("--autostart", action="store_true", help="start at once instead of on a START frame")
+    p = process_parser(
+        "python -m firmware",
+        "X80 motor-board firmware emulator on a CAN bus: reads encoder and current feedback, runs "
+        "the fixed-point controller, sends motor commands (hil/x80hil.dbc).",
+        clock_help="lockstep: one step per feedback; realtime: fixed-rate loop at Ts")
     p.add_argument("--stale", type=float, default=None,
                    help="seconds without fresh feedback before a fault (default 0.1 realtime, 1 lockstep)")
-    p.add_argument("--stats", default=None, help="write run statistics (JSON) here on exit")
     return p
 
 

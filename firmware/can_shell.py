@@ -16,11 +16,11 @@ until the run ends.
 """
 from __future__ import annotations
 
-import os
 import time
 
 from firmware.core import FirmwareCore
 from hil import wire
+from hil.shell import BusShell
 
 HEARTBEAT_S = 0.1
 STALE_REALTIME_S = 0.1
@@ -28,19 +28,22 @@ STALE_LOCKSTEP_S = 1.0
 IDLE_TIMEOUT_S = 60.0
 
 
-class FirmwareShell:
+class FirmwareShell(BusShell):
+    role = "firmware"
+    status_message = "FirmwareStatus"
+    idle_state, fault_state = wire.FW_IDLE, wire.FW_FAULT
+    active_states = (wire.FW_RUNNING, wire.FW_FAULT)
+    cleared_errors = ("ErrDeadlineMiss", "ErrBadFeedback")   # ErrStaleFeedback: latched
+
     def __init__(self, sc, bus, clock: str = "lockstep", stale_s: float | None = None,
                  heartbeat_s: float = HEARTBEAT_S, idle_timeout: float = IDLE_TIMEOUT_S,
                  autostart: bool = False):
-        if clock not in wire.CLOCKS:
-            raise ValueError(f"unknown clock {clock!r}; choose from {', '.join(wire.CLOCKS)}")
-        self.sc, self.bus, self.clock = sc, bus, clock
+        super().__init__(bus, clock, heartbeat_s, idle_timeout, autostart)
+        self.sc = sc
         self.ts = sc.ts
         self.core = FirmwareCore(sc.firmware_config(), sc.controller)
         self.stale_s = stale_s if stale_s is not None else (
             STALE_REALTIME_S if clock == "realtime" else STALE_LOCKSTEP_S)
-        self.heartbeat_s, self.idle_timeout, self.autostart = heartbeat_s, idle_timeout, autostart
-        self.state = wire.FW_IDLE
         self.err = {"ErrStaleFeedback": 0, "ErrDeadlineMiss": 0, "ErrBadFeedback": 0}
         self.enc = self.cur = None           # (step index, (left, right))
         self.last_used = -1                  # step index of the feedback last stepped on
@@ -50,34 +53,13 @@ class FirmwareShell:
         self.stats = {"deadline_misses": 0, "stale_faults": 0, "bad_feedback": 0, "bad_frames": 0,
                       "missed_feedback": 0, "steps": 0, "step_time_ns": [], "step_index": [],
                       "release_lateness_ns": [], "period_ns": []}
-        self._hb_counter = 0
-        self._next_hb = 0.0
-        self._stop = False
         self._next_zero = 0.0
-        self._parent = os.getppid()
-        self._last_runner_frame = time.monotonic()
 
     # -- frames out ---------------------------------------------------------------------------
-    def send(self, name: str, **signals) -> None:
-        self.bus.send(wire.encode(name, **signals))
-
-    def heartbeat(self, force: bool = False) -> None:
-        now = time.monotonic()
-        if not force and now < self._next_hb:
-            return
-        self._next_hb = now + self.heartbeat_s
-        self.send("FirmwareStatus", State=self.state, Counter=self._hb_counter,
-                  DeadlineMisses=min(self.stats["deadline_misses"], 65535),
-                  StepTimeUs=min(self.last_step_us, 65535),
-                  StepIndex=max(self.last_used, 0) & 0xFFFF, **self.err)
-        self._hb_counter = (self._hb_counter + 1) & 0xFF
-        self.err["ErrDeadlineMiss"] = 0
-        self.err["ErrBadFeedback"] = 0
-
-    def set_state(self, state: int) -> None:
-        if state != self.state:
-            self.state = state
-            self.heartbeat(force=True)
+    def status_signals(self) -> dict:
+        return {"DeadlineMisses": min(self.stats["deadline_misses"], 65535),
+                "StepTimeUs": min(self.last_step_us, 65535),
+                "StepIndex": max(self.last_used, 0) & 0xFFFF}
 
     def send_commands(self, setpoints_q, step_index: int) -> None:
         mode = self.core.mode
@@ -101,29 +83,16 @@ class FirmwareShell:
         elif name == "CurrentFeedback":
             self.cur = (sig["StepIndex"], (sig["AdcLeft"], sig["AdcRight"]))
         elif name == "HilControl":
-            self._last_runner_frame = time.monotonic()
-            if sig["Command"] == wire.CMD_STOP:
-                self._stop = True
-            elif sig["Command"] == wire.CMD_START and self.state == wire.FW_IDLE:
-                if sig["Clock"] != wire.CLOCKS[self.clock]:
-                    self.set_state(wire.FW_FAULT)
-                    raise RuntimeError(f"START for another clock ({sig['Clock']}); this firmware runs {self.clock}")
-                self.start()
+            self.runner_control(sig)
         elif name == "PlantStatus":
             if sig["State"] == wire.PLANT_DONE and self.state == wire.FW_RUNNING:
                 self.set_state(wire.FW_DONE)
         return name
 
-    def poll(self, timeout: float) -> str | None:
-        self.heartbeat()
-        msg = self.bus.recv(timeout)
-        if msg is None:
-            if os.getppid() != self._parent:
-                raise RuntimeError("parent process exited")
-            if self.state == wire.FW_IDLE and time.monotonic() - self._last_runner_frame > self.idle_timeout:
-                raise RuntimeError(f"no START within {self.idle_timeout:g} s")
-            return None
-        return self.handle(msg)
+    def idle_error(self, quiet_s: float) -> str | None:
+        if self.state == wire.FW_IDLE and quiet_s > self.idle_timeout:
+            return f"no START within {self.idle_timeout:g} s"
+        return None
 
     # -- the control step -------------------------------------------------------------------------
     def ready(self) -> int | None:
@@ -134,12 +103,15 @@ class FirmwareShell:
         return k if k > self.last_used else None
 
     def control(self, k: int) -> None:
+        """Step the core on feedback k. `periods`: control periods since the feedback last
+        stepped on (>= 1: ready() offers only newer feedback); more than one when feedback went
+        missing, so the core's estimators divide the count difference by the true time."""
+        periods = k - self.last_used
         t0 = time.perf_counter_ns()
-        cmd = self.core.step(self.enc[1], self.cur[1])
+        cmd = self.core.step(self.enc[1], self.cur[1], periods=periods)
         dt = time.perf_counter_ns() - t0
         self.send_commands(cmd, k)
-        if k != self.last_used + 1:
-            self.stats["missed_feedback"] += max(0, k - self.last_used - 1)
+        self.stats["missed_feedback"] += periods - 1
         self.last_used = k
         self.last_feedback_time = time.monotonic()
         self.last_step_us = dt // 1000
@@ -162,26 +134,12 @@ class FirmwareShell:
         self._t0 = time.monotonic()
         self.last_feedback_time = self._t0
 
-    # -- main loops -----------------------------------------------------------------------------
-    def run(self) -> dict:
-        self.heartbeat(force=True)
-        if self.autostart:
-            self.start()
-        while not self._stop:
-            if self.state == wire.FW_IDLE or self.state == wire.FW_DONE:
-                self.poll(0.02)
-            elif self.clock == "lockstep":
-                self._lockstep()
-            else:
-                self._realtime()
-        self.heartbeat(force=True)
-        return self.stats
-
+    # -- the clocks (BusShell.run calls them while running or faulted) ---------------------------
     def _zero(self) -> None:
         self.send_commands((0, 0), max(self.last_used, 0))
 
-    def _lockstep(self) -> None:
-        while not self._stop and self.state in (wire.FW_RUNNING, wire.FW_FAULT):
+    def lockstep(self) -> None:
+        while not self._stop and self.state in self.active_states:
             self.poll(0.02)
             if self.state == wire.FW_FAULT:
                 if time.monotonic() >= self._next_zero:
@@ -194,18 +152,18 @@ class FirmwareShell:
             elif self.check_stale():
                 self._next_zero = 0.0
 
-    def _realtime(self) -> None:
+    def realtime(self) -> None:
         ts = self.ts
         j = 0
         last_release = None
-        while not self._stop and self.state in (wire.FW_RUNNING, wire.FW_FAULT):
+        while not self._stop and self.state in self.active_states:
             release = self._t0 + ts / 2 + j * ts
             while not self._stop:
                 remaining = release - time.monotonic()
                 if remaining <= 0:
                     break
                 self.poll(remaining)
-            if self._stop or self.state not in (wire.FW_RUNNING, wire.FW_FAULT):
+            if self._stop or self.state not in self.active_states:
                 return
             woke = time.monotonic()
             self.stats["release_lateness_ns"].append(int((woke - release) * 1e9))

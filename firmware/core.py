@@ -15,10 +15,11 @@ sign; wrong for a voltage drive while it regenerates, which is one reason the fi
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from .encoder import EncoderOdometry, counter_delta
-from .fixedpoint import clamp, to_q
+from .fixedpoint import clamp, floor_q, to_q
 from .kalman import KalmanQ16
 from .pid import PidQ16
 
@@ -51,13 +52,18 @@ class FirmwareConfig:
     kalman: dict | None = None
     current_limit: float = 5.6    # A, the current-mode setpoint range (the ADC's full scale)
 
+    @property
+    def counts_per_meter(self) -> float:
+        return self.counts_per_rev / (2.0 * math.pi * self.wheel_radius)
+
 
 class OpenLoop:
     """Constant armature voltage: the paper's open-loop case."""
     mode = MODE_VOLTAGE
 
     def __init__(self, config: FirmwareConfig):
-        self.u_q = to_q(max(-config.voltage_limit, min(config.voltage_limit, config.open_loop_voltage)))
+        lim = floor_q(config.voltage_limit)
+        self.u_q = clamp(to_q(config.open_loop_voltage), -lim, lim)
 
     def update(self, motor: int, speed_q: int, current_q: int, distance_counts: int) -> int:
         return self.u_q
@@ -106,7 +112,7 @@ class FirmwareCore:
             self.odometry = tuple(EncoderOdometry(config.counts_per_rev, config.encoder_modulus, config.ts)
                                   for _ in range(2))
         self.amps_per_count_q = to_q(1.0 / config.adc_counts_per_amp)
-        self.limit_q = to_q(config.voltage_limit if self.mode == MODE_VOLTAGE else config.current_limit)
+        self.limit_q = floor_q(config.voltage_limit if self.mode == MODE_VOLTAGE else config.current_limit)
         self.speed_q = [0, 0]
         self.current_q = [0, 0]
         self.command_q = [0, 0]

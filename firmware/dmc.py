@@ -31,18 +31,12 @@ would take hours at 4.3 V to get there; it has weight 0 and no effect on u by de
 """
 from __future__ import annotations
 
-import math
 
-from .fixedpoint import INT32_MAX, clamp, sat32, to_q
+from .fixedpoint import INT32_MAX, clamp, floor_q, sat32, to_q
 
 # firmware.core's MODE_VOLTAGE and MODE_CURRENT (core imports this module to register the
 # controllers, so the values are repeated here; tests/test_dmc.py checks they agree).
 MODE_VOLTAGE, MODE_CURRENT = 0, 1
-
-
-def floor_q(x: float) -> int:
-    """Largest Q16 value <= x (a limit must not round outwards)."""
-    return sat32(math.floor(x * 65536))
 
 
 def rsh(v: int, s: int) -> int:
@@ -110,6 +104,8 @@ class _Dmc:
             raise ValueError(f"{type(self).__name__} needs a gain table in FirmwareConfig.gain_table")
         if doc["model"] != self.model:
             raise ValueError(f"gain table is for the {doc['model']} model, controller needs {self.model}")
+        if doc["ts"] != config.ts:
+            raise ValueError(f"gain table was made for Ts = {doc['ts']!r} s, the loop runs at {config.ts!r} s")
         if config.speed_ref <= 0 and not config.dmc_preview_speed:
             raise ValueError("DMC preview needs a speed: speed_ref or dmc_preview_speed must be > 0")
         t = self.table = DmcTableQ(doc)
@@ -117,7 +113,7 @@ class _Dmc:
             raise ValueError("terrain map: need one torque per segment and one end per inner boundary")
         self.ends = tuple(int(e) for e in config.terrain_ends_counts)
         self.taus = tuple(to_q(v, t.sh["tau"]) for v in config.terrain_torque)
-        counts_per_m = config.counts_per_rev / (6.283185307179586 * config.wheel_radius)
+        counts_per_m = config.counts_per_meter
         v_prev = config.dmc_preview_speed or config.speed_ref
         self.inv_step_q = min(to_q(1.0 / (v_prev * config.ts * counts_per_m)), INT32_MAX)
         omega_ref = config.speed_ref / config.wheel_radius * doc["gear_ratio"]

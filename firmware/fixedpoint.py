@@ -11,6 +11,8 @@ an arithmetic (flooring) shift, as gcc's on signed integers, so results agree bi
 """
 from __future__ import annotations
 
+import math
+
 Q = 16
 ONE = 1 << Q
 INT32_MAX = (1 << 31) - 1
@@ -28,12 +30,17 @@ def to_q(x: float, frac: int = Q) -> int:
     return sat32(int(scaled + 0.5) if scaled >= 0 else -int(-scaled + 0.5))
 
 
+def floor_q(x: float) -> int:
+    """Largest Q16 value <= x: a limit must not round outwards."""
+    return sat32(math.floor(x * ONE))
+
+
 def from_q(q: int, frac: int = Q) -> float:
     return q / (1 << frac)
 
 
 def mul_q(a: int, b: int, frac: int = Q) -> int:
-    """(a*b) >> frac with round-half-up, saturated: C `(int32_t)sat((int64_t)a*b + half) >> frac)`."""
+    """(a*b) >> frac with round-half-up, saturated; in C: sat32(((int64_t)a * b + (1 << (frac-1))) >> frac)."""
     return sat32((a * b + (1 << (frac - 1))) >> frac)
 
 

@@ -7,24 +7,15 @@ from __future__ import annotations
 
 import time
 
-from firmware.core import MODE_CURRENT, MODE_VOLTAGE, FirmwareCore
+from firmware.core import FirmwareCore
 from firmware.fixedpoint import from_q
-from plant_emulator.driver import CurrentDriver, VoltageDriver
+from plant_emulator.driver import make_driver
 from plant_emulator.model import S, Plant
 from plant_emulator.observe import Sample, sample
 from plant_emulator.sensors import Sensors
 
 from .record import RunRecord
 from .scenario import Scenario
-
-
-def make_driver(mode: int, plant: Plant, voltage_limit: float | None = None):
-    """voltage_limit bounds a current-commanded driver's inner loop (None: the battery)."""
-    if mode == MODE_VOLTAGE:
-        return VoltageDriver(plant)
-    if mode == MODE_CURRENT:
-        return CurrentDriver(plant, plant.v_limit if voltage_limit is None else voltage_limit)
-    raise ValueError(f"no motor driver for firmware mode {mode}")
 
 
 def run_meta(sc: Scenario) -> dict:
@@ -52,7 +43,8 @@ def fill_row(rec: RunRecord, k: int, smp: Sample, applied, mean_current, ka: flo
     sh, mo = rec.shared, rec.motor
     sh["t"][k], sh["s"][k], sh["v"][k] = smp.t, smp.s, smp.v
     sh["alpha_deg"][k], sh["xi"][k] = smp.alpha_deg, smp.xi
-    limit = rec.meta["voltage_limit_v"] - 1e-9
+    # At the limit within two Q16 steps: the firmware rounds its limits down (fixedpoint.floor_q).
+    limit = rec.meta["voltage_limit_v"] - 2.0 ** -15
     for m in (0, 1):
         va, ia = applied[m], mean_current[m]
         mo["omega"][k, m] = smp.omega

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import os
 import shutil
 import tempfile
@@ -109,7 +108,10 @@ def write_outputs(out_dir: str | Path, files: dict[str, callable]) -> None:
         raise OSError(f"cannot write to {out}: folder {parent} does not exist")
     if not os.access(parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
         raise OSError(f"cannot write to {out}: permission denied")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=parent))
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=parent))
+    except OSError as exc:
+        raise OSError(f"cannot write to {out}: {exc.strerror}") from None
     try:
         for name, writer in files.items():   # names may hold sub-folders: "pid/run.json"
             (tmp / name).parent.mkdir(parents=True, exist_ok=True)
@@ -130,6 +132,4 @@ def write_json(path: Path, doc: dict) -> None:
 def _jsonable(x):
     if isinstance(x, (np.floating, np.integer)):
         return x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")

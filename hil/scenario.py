@@ -1,6 +1,7 @@
 """A run's settings, and the firmware configuration flashed for it."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -67,8 +68,14 @@ def make_scenario(controller: str, terrain: str = "ditch", params: str | None = 
                   overrides: dict[str, float] | None = None, **kw) -> Scenario:
     """Build a scenario from command-line style names: terrain name or file, parameter file and
     parameter overrides."""
-    if kw.get("duration") is not None and kw["duration"] <= 0:
-        raise ValueError(f"duration must be > 0 s, got {kw['duration']}")
+    ts = kw.get("ts") or DEFAULT_TS
+    duration = kw.get("duration")
+    if duration is not None and not (math.isfinite(duration) and round(duration / ts) >= 1):
+        raise ValueError(f"duration must be a finite number of seconds, at least one control period "
+                         f"({ts:g} s), got {duration}")
+    speed = kw.get("speed_ref")
+    if speed is not None and not (math.isfinite(speed) and speed > 0):
+        raise ValueError(f"speed setpoint must be > 0 m/s, got {speed}")
     if kw.get("estimator") not in (None, *ESTIMATORS):
         raise ValueError(f"unknown estimator {kw['estimator']!r}; choose from {', '.join(ESTIMATORS)}")
     kw = {k: v for k, v in kw.items() if v is not None}

@@ -44,7 +44,7 @@ class CurrentDriver:
             raise ValueError("voltage_limit must be > 0")
         self.plant = plant
         self.v_limit = min(voltage_limit, plant.v_limit)
-        base = 0.5 * p.armature_resistance / (1.0 - p.brush_drop_fraction)
+        base = 0.5 * p.armature_resistance / p.armature_gain
         self.kp = base if kp is None else kp
         self.ki_h = base if ki_h is None else ki_h
         self.integ = [0.0, 0.0]
@@ -96,3 +96,16 @@ class CurrentDriver:
             applied.append(min(max(v_eff, v_lo[m]), v_hi[m]))   # a weighted mean: float rounding only
         plant.applied = (applied[0], applied[1])
         plant.mean_current = (q[0] / plant.ts, q[1] / plant.ts)
+
+
+# The firmware's command modes as the CAN command frame carries them (firmware.core.MODE_*).
+VOLTAGE_MODE, CURRENT_MODE = 0, 1
+
+
+def make_driver(mode: int, plant: Plant, voltage_limit: float | None = None):
+    """voltage_limit bounds a current-commanded driver's inner loop (None: the battery)."""
+    if mode == VOLTAGE_MODE:
+        return VoltageDriver(plant)
+    if mode == CURRENT_MODE:
+        return CurrentDriver(plant, plant.v_limit if voltage_limit is None else voltage_limit)
+    raise ValueError(f"no motor driver for firmware mode {mode}")

@@ -41,8 +41,8 @@ class DriveModel:
         p = params
         self.params = p
         self.terrain = terrain
-        self.j_eff = p.rotor_inertia + p.reflected_inertia
-        self.gain = 1.0 - p.brush_drop_fraction   # terminal voltage reaching the armature
+        self.j_eff = p.effective_inertia
+        self.gain = p.armature_gain
         self.m_per_rad = p.meters_per_motor_radian
         ra, la, ka = p.armature_resistance, p.armature_inductance, p.motor_constant
         a = np.zeros((N_STATES, N_STATES))

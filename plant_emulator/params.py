@@ -13,6 +13,8 @@ from dataclasses import dataclass, fields
 from importlib import resources
 from pathlib import Path
 
+from .jsonfile import read_json
+
 PROVENANCES = ("sourced", "derived", "assumed")
 
 
@@ -64,6 +66,20 @@ class RobotParams:
         Theta*m*r^2 / (2*eta*N^2). N is the gear ratio (motor/wheel), the paper's 1/i_gb."""
         return (self.mass_factor * self.mass * self.wheel_radius**2
                 / (2.0 * self.gearbox_efficiency * self.gear_ratio**2))
+
+    @property
+    def effective_inertia(self) -> float:
+        """J_eff per motor: rotor and wheel assembly plus the chassis reflected through the gearbox."""
+        return self.rotor_inertia + self.reflected_inertia
+
+    @property
+    def armature_gain(self) -> float:
+        """The share of the terminal voltage that reaches the armature: 1 - the brush drop (eq 16)."""
+        return 1.0 - self.brush_drop_fraction
+
+    @property
+    def counts_per_meter(self) -> float:
+        return self.encoder_counts_per_rev / (2.0 * math.pi * self.wheel_radius)
 
     @property
     def load_torque_scale(self) -> float:
@@ -167,17 +183,10 @@ def load_params(path: str | Path | None = None, overrides: dict[str, float] | No
     `overrides`; the result is checked as a whole, like a file."""
     if path is None:
         source = "x80.json (built in)"
-        text = resources.files("plant_emulator").joinpath("data/x80.json").read_text()
+        doc = json.loads(resources.files("plant_emulator").joinpath("data/x80.json").read_text())
     else:
         source = str(path)
-        try:
-            text = Path(path).read_text()
-        except OSError as exc:
-            raise ParamsError(f"cannot read parameter file {path}: {exc.strerror}") from None
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ParamsError(f"{source}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+        doc = read_json(path, "parameter file", ParamsError)
     for key, value in (overrides or {}).items():
         if key not in _RULES:
             raise ParamsError(f"--set: unknown parameter {key!r}")

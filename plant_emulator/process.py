@@ -21,12 +21,12 @@ Heartbeat: PlantStatus every 100 ms of wall time and on every state change.
 """
 from __future__ import annotations
 
-import os
 import time
 
 from firmware.fixedpoint import from_q
 from hil import wire
 from hil.offline import make_driver
+from hil.shell import BusShell
 from plant_emulator.model import S, Plant
 from plant_emulator.observe import sample
 from plant_emulator.sensors import Sensors
@@ -37,57 +37,40 @@ COMMAND_WAIT_S = 0.5        # lockstep: how long a Step waits for its commands (
 IDLE_TIMEOUT_S = 60.0       # no frame from the runner for this long: give up
 
 
-class PlantShell:
+class PlantShell(BusShell):
+    role = "plant"
+    status_message = "PlantStatus"
+    idle_state, fault_state = wire.PLANT_IDLE, wire.PLANT_FAULT
+    active_states = (wire.PLANT_RUNNING, wire.PLANT_COASTING)
+    cleared_errors = ("ErrBadCommand", "ErrOverrun", "ErrLateCommand")   # ErrWatchdog: while coasting
+
     def __init__(self, sc, bus, clock: str = "lockstep", command_wait: float = COMMAND_WAIT_S,
                  watchdog_s: float = WATCHDOG_S, heartbeat_s: float = HEARTBEAT_S,
                  idle_timeout: float = IDLE_TIMEOUT_S, autostart: bool = False):
-        if clock not in wire.CLOCKS:
-            raise ValueError(f"unknown clock {clock!r}; choose from {', '.join(wire.CLOCKS)}")
-        self.sc, self.bus, self.clock = sc, bus, clock
+        super().__init__(bus, clock, heartbeat_s, idle_timeout, autostart)
+        self.sc = sc
         self.n = sc.n_steps
         self.plant = Plant(sc.params, sc.terrain, sc.ts)
         self.sensors = Sensors(sc.params, sc.seed)
         self.drivers = {}
-        self.command_wait, self.heartbeat_s, self.idle_timeout = command_wait, heartbeat_s, idle_timeout
+        self.command_wait = command_wait
         self.watchdog_s = watchdog_s
         self.watchdog_steps = max(1, round(watchdog_s / sc.ts))
-        self.autostart = autostart
         # Latest valid command per motor: (mode, setpoint Q16, step index low 16 bits).
         self.cmd = [None, None]
         self.last_counter = [None, None]
         self.last_valid_step = -10**9       # plant step at which a valid command last arrived
         self.last_valid_time = float("-inf")
         self.k = 0
-        self.state = wire.PLANT_IDLE
         self.err = {"ErrWatchdog": 0, "ErrBadCommand": 0, "ErrOverrun": 0, "ErrLateCommand": 0}
         self.stats = {"late_commands": 0, "coast_periods": 0, "watchdog_trips": 0, "bad_commands": 0,
                       "bad_frames": 0, "repeated_commands": 0, "out_of_order_steps": 0, "overruns": 0, "tick_lateness_ns": []}
-        self._hb_counter = self._truth_counter = 0
-        self._next_hb = 0.0
+        self._truth_counter = 0
         self._coasting = False
-        self._stop = False
-        self._last_runner_frame = time.monotonic()
-        self._parent = os.getppid()
 
     # -- frames out ---------------------------------------------------------------------------
-    def send(self, name: str, **signals) -> None:
-        self.bus.send(wire.encode(name, **signals))
-
-    def heartbeat(self, force: bool = False) -> None:
-        now = time.monotonic()
-        if not force and now < self._next_hb:
-            return
-        self._next_hb = now + self.heartbeat_s
-        self.send("PlantStatus", State=self.state, Counter=self._hb_counter, StepIndex=self.k,
-                  WatchdogTrips=min(self.stats["watchdog_trips"], 65535), **self.err)
-        self._hb_counter = (self._hb_counter + 1) & 0xFF
-        for key in ("ErrBadCommand", "ErrOverrun", "ErrLateCommand"):   # latched per heartbeat
-            self.err[key] = 0
-
-    def set_state(self, state: int) -> None:
-        if state != self.state:
-            self.state = state
-            self.heartbeat(force=True)
+    def status_signals(self) -> dict:
+        return {"StepIndex": self.k, "WatchdogTrips": min(self.stats["watchdog_trips"], 65535)}
 
     def publish_feedback(self) -> None:
         counts, adc = self.sensors.read(self.plant.x[S], self.plant.mean_current)
@@ -132,32 +115,15 @@ class PlantShell:
                 self.last_valid_step = self.k
                 self.last_valid_time = time.monotonic()
         elif name == "HilControl":
-            self._last_runner_frame = time.monotonic()
-            if sig["Command"] == wire.CMD_STOP:
-                self._stop = True
-            elif sig["Command"] == wire.CMD_START and self.state == wire.PLANT_IDLE:
-                if sig["Clock"] != wire.CLOCKS[self.clock]:
-                    self.set_state(wire.PLANT_FAULT)
-                    raise RuntimeError(f"START for another clock ({sig['Clock']}); this plant runs {self.clock}")
-                self.start()
+            self.runner_control(sig)
         elif name == "Step":
             self._last_runner_frame = time.monotonic()
         return name, sig
 
-    def poll(self, timeout: float):
-        """Receive one frame (or time out), keeping the heartbeat and the guards going."""
-        self.heartbeat()
-        msg = self.bus.recv(timeout)
-        if msg is None:
-            self._guards()
-            return None
-        return self.handle(msg)
-
-    def _guards(self) -> None:
-        if os.getppid() != self._parent:
-            raise RuntimeError("parent process exited")
-        if self.clock == "lockstep" and time.monotonic() - self._last_runner_frame > self.idle_timeout:
-            raise RuntimeError(f"no frame from the runner for {self.idle_timeout:g} s")
+    def idle_error(self, quiet_s: float) -> str | None:
+        if self.clock == "lockstep" and quiet_s > self.idle_timeout:
+            return f"no frame from the runner for {self.idle_timeout:g} s"
+        return None
 
     # -- the period -----------------------------------------------------------------------------
     def _fresh(self, k: int) -> bool:
@@ -212,23 +178,8 @@ class PlantShell:
         self._t0 = time.monotonic()
         self.publish_feedback()
 
-    # -- main loops -----------------------------------------------------------------------------
-    def run(self) -> dict:
-        self.heartbeat(force=True)
-        if self.autostart:
-            self.start()
-        while not self._stop:
-            if self.state in (wire.PLANT_RUNNING, wire.PLANT_COASTING):
-                if self.clock == "lockstep":
-                    self._lockstep_period()
-                else:
-                    self._realtime_period()
-            else:
-                self.poll(0.02)
-        self.heartbeat(force=True)
-        return self.stats
-
-    def _lockstep_period(self) -> None:
+    # -- the clocks (BusShell.run calls them while running or coasting) -------------------------
+    def lockstep(self) -> None:
         while not self._stop:
             got = self.poll(0.05)
             if got is None or got[0] != "Step":
@@ -247,7 +198,7 @@ class PlantShell:
             self.advance()
             return
 
-    def _realtime_period(self) -> None:
+    def realtime(self) -> None:
         due = self._t0 + (self.k + 1) * self.sc.ts
         while not self._stop:
             remaining = due - time.monotonic()

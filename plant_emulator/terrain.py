@@ -7,10 +7,11 @@ still has ground under it.
 from __future__ import annotations
 
 import bisect
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+
+from .jsonfile import read_json
 
 
 class TerrainError(ValueError):
@@ -104,10 +105,4 @@ def load_terrain(spec: str) -> Terrain:
     path = Path(spec)
     if not path.exists():
         raise TerrainError(f"unknown terrain {spec!r}: not a built-in ({', '.join(BUILTIN)}) and no such file")
-    try:
-        doc = json.loads(path.read_text())
-    except OSError as exc:
-        raise TerrainError(f"cannot read terrain file {path}: {exc.strerror}") from None
-    except json.JSONDecodeError as exc:
-        raise TerrainError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    return parse_terrain(doc, source=str(path))
+    return parse_terrain(read_json(path, "terrain file", TerrainError), source=str(path))

@@ -7,6 +7,9 @@ import pytest
 
 from hil.cli import main
 from hil.record import read_timeseries
+from plant_emulator.model import Plant
+from plant_emulator.params import load_params
+from plant_emulator.terrain import DITCH
 
 
 def run_cli(*argv):
@@ -52,6 +55,11 @@ def test_run_json_energy_agrees_with_the_timeseries(sims, controller):
     assert energy == pytest.approx(run["energy_j"], rel=0.02)
     drawn = float(np.sum(np.maximum(ts["v_a"] * ts["i_a"], 0)) * run["ts"])
     assert drawn == pytest.approx(run["energy_drawn_j"], rel=0.02)
+    # Independently: the plant driven again by the CSV's voltages integrates its own charge.
+    plant = Plant(load_params(), DITCH, run["ts"])
+    for vl, vr in zip(ts["v_a"][0::2], ts["v_a"][1::2]):
+        plant.step(vl, vr)
+    assert plant.energy_j == pytest.approx(run["energy_j"], rel=1e-6)
     assert (sims[controller] / "figure.png").stat().st_size > 10_000
 
 
@@ -83,7 +91,11 @@ def bad_terrain_file(tmp_path):
     (["--controller", "pid", "--params", bad_param_file], "missing parameter 'wheel_radius'"),
     (["--controller", "pid", "--terrain", bad_terrain_file], "segment 0 length -1.0 must be > 0"),
     (["--controller", "pid", "--terrain", "/nonexistent/t.json"], "unknown terrain"),
-    (["--controller", "pid", "--duration", "-1"], "duration must be > 0"),
+    (["--controller", "pid", "--duration", "-1"], "duration must be a finite number of seconds"),
+    (["--controller", "pid", "--duration", "0.001"], "at least one control period"),
+    (["--controller", "pid", "--duration", "inf"], "duration must be a finite number of seconds"),
+    (["--controller", "pid", "--duration", "nan"], "duration must be a finite number of seconds"),
+    (["--controller", "pid", "--speed-ref", "-1"], "speed setpoint must be > 0"),
 ])
 def test_bad_input_gives_one_line_and_no_output(tmp_path, capsys, extra, message):
     argv = [a(tmp_path) if callable(a) else a for a in extra]

@@ -13,7 +13,8 @@ from firmware import core
 from firmware.core import FirmwareCore
 from firmware.dmc import DmcCurrent, DmcVoltage, floor_q
 from firmware.fixedpoint import from_q
-from hil.offline import make_driver, run_offline
+from hil.offline import run_offline
+from plant_emulator.driver import make_driver
 from hil.scenario import make_scenario
 from plant_emulator.model import S, Plant
 from plant_emulator.sensors import Sensors
@@ -25,6 +26,8 @@ GCC = shutil.which("gcc")
 
 def test_modes_agree_with_core():
     assert (DmcVoltage.mode, DmcCurrent.mode) == (core.MODE_VOLTAGE, core.MODE_CURRENT)
+    from plant_emulator import driver
+    assert (driver.VOLTAGE_MODE, driver.CURRENT_MODE) == (core.MODE_VOLTAGE, core.MODE_CURRENT)
     assert core.CONTROLLERS["dmc-voltage"] is DmcVoltage and core.CONTROLLERS["dmc-current"] is DmcCurrent
 
 

@@ -186,10 +186,12 @@ def test_gains_command_writes_both_files(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv,msg", [
     (["--np", "10", "--nc", "11"], "Nc (11) must not exceed Np (10)"),
-    (["--w-omega", "-0.1"], "weight w-omega must be >= 0"),
+    (["--w-omega", "-0.1"], "weight w-omega must be a finite number >= 0"),
     (["--ts", "0"], "Ts must be > 0"),
     (["--ts", "-0.02"], "Ts must be > 0"),
     (["--model", "hydraulic"], "unknown model 'hydraulic'"),
+    (["--w-omega", "inf"], "weight w-omega must be a finite number >= 0"),
+    (["--np", "30000", "--nc", "10"], "Np (30000) must be at most 2000"),
 ])
 def test_gains_command_rejects_bad_settings(tmp_path, capsys, argv, msg):
     out = tmp_path / "t"

@@ -51,6 +51,7 @@ import numpy as np
 from scipy.linalg import expm
 
 from firmware.fixedpoint import to_q
+from plant_emulator.jsonfile import read_json
 from plant_emulator.params import ParamsError, RobotParams, load_params
 
 FORMAT = "x80hil-dmc-gains"
@@ -62,6 +63,7 @@ OMEGA_INDEX = {"voltage": 0, "current": 1}
 GAIN_BITS = 30        # |gain_q| <= 2^30
 TORQUE_BITS = 27      # |torque_q| <= 2^27: 16 preview products of 2^30 * 2^27 stay below 2^63
 MAX_SEGMENTS = 16
+MAX_HORIZON = 2000       # Np beyond this is a typo, not a design: see Settings.check
 
 
 class GainsError(ValueError):
@@ -88,12 +90,15 @@ class Settings:
         for name, v in (("Np", self.np_), ("Nc", self.nc)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise GainsError(f"{name} must be a whole number >= 1, got {v!r}")
+        if self.np_ > MAX_HORIZON:
+            raise GainsError(f"Np ({self.np_}) must be at most {MAX_HORIZON}: the dense build needs "
+                             f"Np^2 memory, and at Ts = 0.02 s {MAX_HORIZON} steps look {MAX_HORIZON * 0.02:g} s ahead")
         if self.nc > self.np_:
             raise GainsError(f"Nc ({self.nc}) must not exceed Np ({self.np_})")
         for name in ("w_u", "w_omega", "w_current", "w_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
-                raise GainsError(f"weight {name.replace('_', '-')} must be >= 0, got {v!r}")
+                raise GainsError(f"weight {name.replace('_', '-')} must be a finite number >= 0, got {v!r}")
         if self.w_u <= 0:
             raise GainsError("weight w-u on the manipulated variable must be > 0 (else the QP is singular)")
         if not (0 < self.bias_filter <= 1):
@@ -112,9 +117,9 @@ class Settings:
 def continuous_model(params: RobotParams, model: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(A, B, E) of dx/dt = A x + B u + E d for one motor (module docstring)."""
     p = params
-    j = p.rotor_inertia + p.reflected_inertia
+    j = p.effective_inertia
     ra, la, ka, dm = p.armature_resistance, p.armature_inductance, p.motor_constant, p.viscous_damping
-    g = 1.0 - p.brush_drop_fraction
+    g = p.armature_gain
     if model == "voltage":
         a = np.array([[-dm / j, ka / j], [-ka / la, -ra / la]])
         b = np.array([0.0, g / la])
@@ -198,7 +203,7 @@ def fixed_tables(params: RobotParams, s: Settings, a, b, e, g: dict) -> dict:
           "kw": shift_for(g["kw"]), "p": shift_for(prefix), "tau": shift_for([tau_max], TORQUE_BITS)}
     w = OMEGA_INDEX[s.model]
     inv_b = 1.0 / b[w]          # u per rad/s of the next speed: the omega > 0 bound
-    gr = 1.0 - p.brush_drop_fraction
+    gr = p.armature_gain
     # Current model: |V_a| <= V_lim as a current range, quasi-static (La dI/dt neglected; the
     # electrical time constant is 0.45 ms against Ts = 20 ms): I = (g V - Ka omega) / Ra.
     lim = np.array([gr / p.armature_resistance, p.motor_constant / p.armature_resistance])
@@ -253,8 +258,8 @@ def make_table(params: RobotParams, settings: Settings) -> dict:
         "float": {"a": a.tolist(), "b": b.tolist(), "e": e.tolist(),
                   "kx": g["kx"].tolist(), "kw": g["kw"].tolist(), "kd": g["kd"].tolist(),
                   # the voltage a current needs, V = (Ra I + Ka omega)/g (constraints, mpc-qp)
-                  "ra_g": params.armature_resistance / (1.0 - params.brush_drop_fraction),
-                  "ka_g": params.motor_constant / (1.0 - params.brush_drop_fraction)},
+                  "ra_g": params.armature_resistance / params.armature_gain,
+                  "ka_g": params.motor_constant / params.armature_gain},
         "fixed": fixed_tables(params, settings, a, b, e, g),
     }
     doc["sha256"] = hashlib.sha256(_canonical(doc)).hexdigest()
@@ -280,14 +285,7 @@ def check_table(doc: object, params: RobotParams, source: str = "<table>") -> di
 
 
 def load_table(path: str | Path, params: RobotParams) -> dict:
-    path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except OSError as exc:
-        raise GainsError(f"cannot read gain table {path}: {exc.strerror}") from None
-    except json.JSONDecodeError as exc:
-        raise GainsError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    return check_table(doc, params, str(path))
+    return check_table(read_json(path, "gain table", GainsError), params, str(path))
 
 
 def _c_array(name: str, values, per_line: int = 8) -> str:
@@ -326,7 +324,10 @@ def write_table(doc: dict, json_path: Path, header_path: Path) -> None:
     tmps = []
     try:
         for path, text in texts.items():
-            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.resolve().parent)
+            try:
+                fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.resolve().parent)
+            except OSError as exc:
+                raise GainsError(f"cannot write {path}: {exc.strerror}") from None
             tmps.append(tmp)
             with os.fdopen(fd, "w") as fh:
                 fh.write(text)
@@ -344,7 +345,7 @@ def terrain_map(params: RobotParams, terrain) -> tuple[tuple[int, ...], tuple[fl
     v > 0): what the firmware carries to preview the load. The last segment runs on for ever."""
     if len(terrain.lengths_m) > MAX_SEGMENTS:
         raise GainsError(f"terrain {terrain.name!r} has {len(terrain.lengths_m)} segments, the firmware holds {MAX_SEGMENTS}")
-    counts_per_m = params.encoder_counts_per_rev / (2.0 * math.pi * params.wheel_radius)
+    counts_per_m = params.counts_per_meter
     ends, end = [], 0.0
     for length in terrain.lengths_m:
         end += length

@@ -161,8 +161,8 @@ def design(params: RobotParams, ts: float = DEFAULT_TS, *, load_noise: float = D
 
     p = params
     ra, la, ka, n = p.armature_resistance, p.armature_inductance, p.motor_constant, p.gear_ratio
-    j = p.rotor_inertia + p.reflected_inertia
-    g = 1.0 - p.brush_drop_fraction
+    j = p.effective_inertia
+    g = p.armature_gain
     c = p.encoder_counts_per_rev / (2.0 * math.pi)
     a = (ka * ka / ra + p.viscous_damping) / j
     bu = ka * g / (ra * j * n)

@@ -13,15 +13,13 @@ q and the bounds change (`update`), and OSQP warm-starts from the previous solut
 """
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import osqp
 from scipy import sparse
 
 from firmware.core import CONTROLLERS, MODE_CURRENT, MODE_VOLTAGE
-from firmware.dmc import floor_q
-from firmware.fixedpoint import from_q, to_q
+from firmware.fixedpoint import floor_q, from_q, to_q
 
 
 
@@ -53,7 +51,7 @@ class MpcQp:
         self.ref[w] = config.speed_ref / config.wheel_radius * self.gear
         self.ends = np.asarray(config.terrain_ends_counts, dtype=float)
         self.taus = np.asarray(config.terrain_torque, dtype=float)
-        counts_per_m = config.counts_per_rev / (2.0 * math.pi * config.wheel_radius)
+        counts_per_m = config.counts_per_meter
         self.step_counts = (config.dmc_preview_speed or config.speed_ref) * config.ts * counts_per_m
         self.q_y, self.r = q_y, r
         nz = nx * np_ + nc
@@ -93,6 +91,7 @@ class MpcQp:
         self.x = np.zeros((2, nx))
         self.bias = np.zeros((2, nx))
         self.last_status = None
+        self.unsolved = 0
         self.last_iter = 0
         self.solve_time_s = 0.0
 
@@ -128,6 +127,8 @@ class MpcQp:
         self.solve_time_s = res.info.run_time
         if res.x is None or not np.all(np.isfinite(res.x)):
             raise RuntimeError(f"OSQP failed: {res.info.status}")
+        if res.info.status not in ("solved", "solved inaccurate"):
+            self.unsolved += 1     # e.g. the iteration limit: the iterate is used, and counted
         self.z = res.x
         return float(res.x[self.iu])
 
@@ -136,7 +137,7 @@ class MpcQp:
         omega = from_q(speed_q) * self.gear
         b[w] += self.bias_filter * (omega - x[w] - b[w])
         if w == 0:
-            cur = from_q(current_q) * (1.0 if x[1] >= 0 else -1.0)
+            cur = from_q(current_q)      # signed by the firmware core's estimator
             b[1] += self.bias_filter * (cur - x[1] - b[1])
         d = self.preview(distance_counts)
         u = self.solve(motor, x, b, d)
