@@ -4,9 +4,9 @@ closes the current loop).
 
 Integer Q16.16 arithmetic as firmware/fixedpoint.py, all state preallocated at construction, no
 I/O. tests/c/dmc_step.c does the same step in C99, bit for bit. Per motor and period:
-  1. measured outputs, motor side: omega = speed_q * gear ratio (speed_q is WHEEL rad/s; from the
-     encoder now, from the Kalman filter later: either is just `speed_q`). The voltage model also
-     uses the current, signed, as the firmware core's estimator gives it.
+  1. measured outputs, motor side: omega = speed_q * gear ratio (speed_q is WHEEL rad/s, from the
+     firmware core's estimator, Kalman filter or count difference). The voltage model also uses
+     the current, signed, from the same estimator.
   2. offset-free by DMC's output correction: an internal model x runs on the applied moves and the
      previewed torque (an independent model, so sensor noise does not enter through kx), and the
      bias b = y_meas - x, filtered b += bias_gain*(y_meas - x - b), shifts every prediction over

@@ -55,6 +55,8 @@ def run_files(rec: RunRecord) -> dict:
 
 
 def cmd_sim(args) -> int:
+    if args.voltage is not None and args.controller != "open-loop":
+        raise ValueError("--voltage sets the open-loop voltage; it does not apply to " + args.controller)
     sc = scenario_from_args(args, args.controller,
                             **({} if args.voltage is None else {"open_loop_voltage": args.voltage}))
     rec = run_offline(sc)

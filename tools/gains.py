@@ -10,7 +10,7 @@ plant folds it) and the measured disturbance d = the road torque per motor (N*m)
       The paper keeps V_brush as an unmeasured disturbance; since eq 16 states it is 2 % of V_a, the
       known proportional part is in the model (g) and any remaining mismatch is left to the bias.
   current (eqs 15-18 with the Porter-Bradshaw change of eqs 20-24): x = [S_a - La I_a/g, omega],
-      u = I_a, y = x (D = 0 as eq 24).  dx1/dt = (Ra I + Ka omega)/g;  J domega/dt = Ka I - D omega - d.
+      u = I_a, y = x (eq 24's D matrix, the feed-through, is 0).  dx1/dt = (Ra I + Ka omega)/g;  J domega/dt = Ka I - D omega - d.
 Both are discretised with a zero-order hold over Ts (exact, scipy.linalg.expm).
 
 Cost (eq 6; u itself is penalised, not its increments), first move u_k only:
