@@ -34,6 +34,8 @@ class FirmwareShell(BusShell):
     idle_state, fault_state = wire.FW_IDLE, wire.FW_FAULT
     active_states = (wire.FW_RUNNING, wire.FW_FAULT)
     cleared_errors = ("ErrDeadlineMiss", "ErrBadFeedback")   # ErrStaleFeedback: latched
+    inputs = ("EncoderFeedback", "CurrentFeedback")
+    bad_input_stat, bad_input_err = "bad_feedback", "ErrBadFeedback"
 
     def __init__(self, sc, bus, clock: str = "lockstep", stale_s: float | None = None,
                  heartbeat_s: float = HEARTBEAT_S, idle_timeout: float = IDLE_TIMEOUT_S,
@@ -70,14 +72,10 @@ class FirmwareShell(BusShell):
 
     # -- frames in ----------------------------------------------------------------------------
     def handle(self, msg) -> str | None:
-        try:
-            name, sig = wire.decode(msg)
-        except wire.WireError:
-            self.stats["bad_frames"] += 1
-            if msg.arbitration_id in (wire.frame_id("EncoderFeedback"), wire.frame_id("CurrentFeedback")):
-                self.stats["bad_feedback"] += 1
-                self.err["ErrBadFeedback"] = 1
+        frame = self.decode(msg)
+        if frame is None:
             return None
+        name, sig = frame
         if name == "EncoderFeedback":
             self.enc = (sig["StepIndex"], (sig["CountsLeft"], sig["CountsRight"]))
         elif name == "CurrentFeedback":

@@ -14,7 +14,9 @@ The first update has no derivative kick (e_prev = e). All state is three integer
 """
 from __future__ import annotations
 
-from .fixedpoint import clamp, mul_q, sat32, to_q
+from .fixedpoint import INT32_MAX, INT32_MIN, Q, to_q
+
+HALF = 1 << (Q - 1)
 
 
 class PidQ16:
@@ -38,11 +40,16 @@ class PidQ16:
         self.started = False
 
     def update(self, ref_q: int, meas_q: int) -> int:
-        err = sat32(ref_q - meas_q)
+        # mul_q, clamp and sat32 of firmware/fixedpoint.py written out: this runs every period
+        # for each motor, and CPython's calls cost more than the arithmetic.
+        lo, hi = self.u_min_q, self.u_max_q
+        err = ref_q - meas_q
+        err = INT32_MAX if err > INT32_MAX else INT32_MIN if err < INT32_MIN else err
         if not self.started:
             self.prev_err_q = err
             self.started = True
-        self.integ_q = clamp(self.integ_q + mul_q(self.ki_ts_q, err), self.u_min_q, self.u_max_q)
-        deriv = mul_q(self.kd_ts_q, sat32(err - self.prev_err_q))
+        integ = self.integ_q + ((self.ki_ts_q * err + HALF) >> Q)
+        self.integ_q = integ = lo if integ < lo else hi if integ > hi else integ
+        u = ((self.kp_q * err + HALF) >> Q) + integ + ((self.kd_ts_q * (err - self.prev_err_q) + HALF) >> Q)
         self.prev_err_q = err
-        return clamp(sat32(mul_q(self.kp_q, err) + self.integ_q + deriv), self.u_min_q, self.u_max_q)
+        return lo if u < lo else hi if u > hi else u

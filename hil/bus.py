@@ -137,6 +137,7 @@ def stop_process(proc: subprocess.Popen | None, timeout: float = 3.0) -> int | N
     if proc.poll() is None:
         try:
             os.killpg(proc.pid, signal.SIGTERM)
+            os.killpg(proc.pid, signal.SIGCONT)    # a stopped process acts on the TERM at once
         except ProcessLookupError:
             pass
         try:
@@ -227,7 +228,23 @@ def add_run_spec_args(p) -> None:
                    help="further Scenario fields as a JSON object, e.g. '{\"open_loop_voltage\": 3.5}'")
 
 
-def _raise_interrupt(signum, frame):
+def process_parser(prog: str, description: str, clock_help: str):
+    """The bus processes' common command line: the bus (required), the run spec, --clock,
+    --autostart and --stats; the caller adds its own options."""
+    import argparse   # noqa: PLC0415
+
+    from hil import wire   # noqa: PLC0415
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    add_bus_args(p, required=True)
+    add_run_spec_args(p)
+    p.add_argument("--clock", choices=tuple(wire.CLOCKS), default="lockstep", help=clock_help)
+    p.add_argument("--autostart", action="store_true", help="start at once instead of on a START frame")
+    p.add_argument("--stats", default=None, help="write run statistics (JSON) here on exit")
+    return p
+
+
+def raise_interrupt(signum, frame):
+    """A signal handler (SIGTERM) that unwinds like Ctrl-C, so `finally` blocks clean up."""
     raise KeyboardInterrupt
 
 
@@ -246,7 +263,7 @@ def proc_main(prog: str, parser, run, argv=None, filters=()) -> int:
     except ValueError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
-    signal.signal(signal.SIGTERM, _raise_interrupt)
+    signal.signal(signal.SIGTERM, raise_interrupt)
     bus = None
     stats = {}
     code = 0

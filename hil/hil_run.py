@@ -38,13 +38,14 @@ from plant_emulator.observe import Sample
 from . import compare as cmp
 from . import wire
 from .bus import (BusConfig, BusConfigError, BusServer, add_bus_args, config_from_args, open_bus,
-                  shutdown_bus, stop_process)
+                  raise_interrupt, shutdown_bus, stop_process)
 from .options import RunSpec, add_scenario_args, run_spec_from_args
 from .offline import fill_row, run_meta, run_offline
 from .record import RunRecord, write_json, write_outputs
 
 STARTUP_TIMEOUT_S = 60.0      # process start-up: imports on a loaded machine
-STEP_TIMEOUT_S = 10.0         # lockstep: no commands for this long and the run fails
+STEP_TIMEOUT_S = 10.0         # lockstep: no progress (the next step's commands) for this long fails
+REALTIME_SLACK_S = 10.0       # realtime: the run's duration plus this and the run fails
 LOG_FORMATS = ("blf", "asc", "log")
 
 # Which field of each message numbers it, and modulo what (lost / out-of-order counting).
@@ -109,8 +110,19 @@ class Child:
 class HilResult:
     record: RunRecord
     hil: dict
-    log_path: Path
+    log_path: Path | None                          # None: the log is in log_data
     counted: dict = field(default_factory=dict)    # frames the runner counted, by message name
+    log_data: bytes | None = None                  # the log, when run_hil's own folder is gone
+
+    @property
+    def log_name(self) -> str:
+        return self.hil["log"]
+
+    def write_log(self, path) -> None:
+        if self.log_path is not None:
+            shutil.copyfile(self.log_path, path)
+        else:
+            Path(path).write_bytes(self.log_data)
 
 
 def start_child(module: str, spec: RunSpec, bus: BusConfig, clock: str, workdir: Path,
@@ -145,19 +157,37 @@ def run_hil(spec: RunSpec, clock: str = "lockstep", bus_cfg: BusConfig | None = 
             log_format: str = "blf", progress=None, server: BusServer | None = None,
             workdir: str | Path | None = None, on_started=None,
             cancel: threading.Event | None = None) -> HilResult:
-    """One HIL run. The log and the processes' scratch files go to `workdir` (a fresh temporary
-    folder when None; the caller moves the log out). `on_started(children)` is for tests; a set
-    `cancel` event stops the run (HilError) and everything it started."""
+    """One HIL run. The log and the processes' scratch files go to `workdir`; when None, to a
+    temporary folder that is removed before this returns or raises (the log is then in the
+    result's `log_data`, `log_path` None). `on_started(children)` is for tests; a set `cancel`
+    event stops the run (HilError) and everything it started."""
     if clock not in wire.CLOCKS:
         raise ValueError(f"unknown clock {clock!r}; choose from {', '.join(wire.CLOCKS)}")
     if log_format not in LOG_FORMATS:
         raise ValueError(f"unknown log format {log_format!r}; choose from {', '.join(LOG_FORMATS)}")
     sc = spec.scenario()                               # bad input fails before anything starts
+    if sc.n_steps < 1:
+        raise ValueError(f"duration {sc.duration:g} s is shorter than one control period "
+                         f"({sc.ts:g} s)")
     if sc.n_steps >= wire.TRUTH_STEP_LIMIT:
         raise ValueError(f"duration {sc.duration:g} s is too long for the wire "
                          f"(at most {wire.TRUTH_STEP_LIMIT - 1} periods)")
     wire.database()
-    work = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="x80hil-"))
+    if workdir is not None:
+        return _run_in(Path(workdir), spec, sc, clock, bus_cfg, log_format, progress, server,
+                       on_started, cancel)
+    work = Path(tempfile.mkdtemp(prefix="x80hil-"))
+    try:
+        res = _run_in(work, spec, sc, clock, bus_cfg, log_format, progress, server, on_started,
+                      cancel)
+        res.log_data, res.log_path = res.log_path.read_bytes(), None
+        return res
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _run_in(work: Path, spec: RunSpec, sc, clock, bus_cfg, log_format, progress, server,
+            on_started, cancel) -> HilResult:
     log_path = work / f"hil.{log_format}"
     own_server = None
     bus = notifier = recorder = None
@@ -184,21 +214,16 @@ def run_hil(spec: RunSpec, clock: str = "lockstep", bus_cfg: BusConfig | None = 
         if on_started is not None:
             on_started(children)
         # Both heartbeats.
-        seen = set()
+        seen, both = set(), {"plant", "firmware"}
         hb_ids = {wire.frame_id("PlantStatus"): "plant", wire.frame_id("FirmwareStatus"): "firmware"}
         deadline = time.monotonic() + STARTUP_TIMEOUT_S
-        while seen != {"plant", "firmware"}:
-            _check_cancel(cancel)
-            msg = reader.get_message(0.05)
+        while seen != both:
+            msg = _next_frame(reader, children, server, cancel, "before its first heartbeat")
             if msg is not None and msg.arbitration_id in hb_ids:
                 seen.add(hb_ids[msg.arbitration_id])
-            elif msg is None:
-                _check_alive(children, "before its first heartbeat")
-                if server is not None and not server.alive():
-                    raise HilError("the bus server exited")
-                if time.monotonic() > deadline:
-                    missing = ", ".join(sorted({"plant", "firmware"} - seen))
-                    raise HilError(f"no heartbeat from {missing} within {STARTUP_TIMEOUT_S:g} s")
+            if seen != both and time.monotonic() > deadline:
+                missing = ", ".join(sorted(both - seen))
+                raise HilError(f"no heartbeat from {missing} within {STARTUP_TIMEOUT_S:g} s")
         t_run = time.monotonic()
         send("HilControl", Command=wire.CMD_START, Clock=wire.CLOCKS[clock], Counter=0)
         n = sc.n_steps
@@ -261,30 +286,65 @@ def _check_cancel(cancel) -> None:
         raise HilError("run cancelled")
 
 
-def _clock_lockstep(reader, send, children, n, progress, server, cancel=None) -> None:
+def _next_frame(reader, children, server, cancel, where: str):
+    """One pass of a runner loop: the cancel event, both processes and the bus server are checked
+    on every pass (a process can keep sending while the run makes no progress), then the next
+    frame, or None after 50 ms."""
+    _check_cancel(cancel)
+    _check_alive(children, where)
+    if server is not None and not server.alive():
+        raise HilError("the bus server exited")
+    return reader.get_message(0.05)
+
+
+def _truth_index(msg, truth_id: int) -> dict | None:
+    """The signals of a TruthIndex frame (`Final` set: the plant's run is over); None for any
+    other frame or one that does not decode."""
+    if msg is None or msg.arbitration_id != truth_id:
+        return None
+    try:
+        return wire.decode(msg)[1]
+    except wire.WireError:
+        return None
+
+
+def _firmware_fault(msg, status_id: int) -> str | None:
+    """Why, when `msg` is a FirmwareStatus frame saying FAULT; else None."""
+    if msg is None or msg.arbitration_id != status_id:
+        return None
+    try:
+        _, sig = wire.decode(msg)
+    except wire.WireError:
+        return None
+    if sig["State"] != wire.FW_FAULT:
+        return None
+    why = [text for key, text in (("ErrStaleFeedback", "stale feedback"),
+                                  ("ErrBadFeedback", "bad feedback"),
+                                  ("ErrDeadlineMiss", "deadline miss")) if sig.get(key)]
+    return ", ".join(why) or "no reason given"
+
+
+def _clock_lockstep(reader, send, children, n, progress, server, cancel=None,
+                    step_timeout: float | None = None) -> None:
+    """Send Step(k) once both commands answering feedback k are in; return on the plant's final
+    truth frame. Fails when the firmware faults (a faulted firmware never answers again) or
+    nothing progresses for `step_timeout` seconds, whatever frames keep coming."""
+    step_timeout = STEP_TIMEOUT_S if step_timeout is None else step_timeout
     cmd_ids = {wire.frame_id(nm): i for i, nm in enumerate(wire.MOTOR_CMD)}
-    truth_id = wire.frame_id("TruthIndex")
+    truth_id, status_id = wire.frame_id("TruthIndex"), wire.frame_id("FirmwareStatus")
     k, have = 0, [False, False]
     last = time.monotonic()
     every = max(1, n // 20)
     while True:
-        _check_cancel(cancel)
-        msg = reader.get_message(0.05)
+        msg = _next_frame(reader, children, server, cancel, f"at step {k} of {n}")
         now = time.monotonic()
-        if msg is None:
-            _check_alive(children, f"at step {k} of {n}")
-            if server is not None and not server.alive():
-                raise HilError("the bus server exited")
-            if now - last > STEP_TIMEOUT_S:
-                raise HilError(f"no motor commands for step {k} within {STEP_TIMEOUT_S:g} s")
-            continue
-        i = cmd_ids.get(msg.arbitration_id)
+        i = None if msg is None else cmd_ids.get(msg.arbitration_id)
         if i is not None and k < n:
             try:
                 _, sig = wire.decode(msg)
             except wire.WireError:
-                continue
-            if sig["StepIndex"] == k & 0xFFFF:
+                sig = None
+            if sig is not None and sig["StepIndex"] == k & 0xFFFF:
                 have[i] = True
                 if have[0] and have[1]:
                     send("Step", StepIndex=k, Counter=k & 0xFF)
@@ -293,38 +353,34 @@ def _clock_lockstep(reader, send, children, n, progress, server, cancel=None) ->
                     last = now
                     if progress is not None and (k % every == 0 or k == n):
                         progress(k, n)
-        elif msg.arbitration_id == truth_id:
-            try:
-                _, sig = wire.decode(msg)
-            except wire.WireError:
-                continue
-            if sig["Final"]:
-                return
+        truth = _truth_index(msg, truth_id)
+        if truth is not None and truth["Final"]:
+            return
+        fault = _firmware_fault(msg, status_id)
+        if fault is not None:
+            raise HilError(f"the firmware faulted ({fault}) at step {k} of {n}")
+        if now - last > step_timeout:
+            what = (f"no motor commands for step {k}" if k < n
+                    else "no final truth frame from the plant after the last step")
+            raise HilError(f"{what} within {step_timeout:g} s")
 
 
-def _wait_realtime(reader, children, n, ts, progress, server, cancel=None) -> None:
+def _wait_realtime(reader, children, n, ts, progress, server, cancel=None,
+                   slack: float | None = None) -> None:
+    """Wait for the plant's final truth frame, at most the run's duration plus `slack` seconds."""
+    slack = REALTIME_SLACK_S if slack is None else slack
     truth_id = wire.frame_id("TruthIndex")
-    deadline = time.monotonic() + n * ts + 10.0
+    deadline = time.monotonic() + n * ts + slack
     every = max(1, n // 20)
     while True:
-        _check_cancel(cancel)
-        msg = reader.get_message(0.05)
-        if msg is None:
-            _check_alive(children, "during the run")
-            if server is not None and not server.alive():
-                raise HilError("the bus server exited")
-            if time.monotonic() > deadline:
-                raise HilError("the real-time run did not finish in time")
-            continue
-        if msg.arbitration_id == truth_id:
-            try:
-                _, sig = wire.decode(msg)
-            except wire.WireError:
-                continue
-            if sig["Final"]:
+        truth = _truth_index(_next_frame(reader, children, server, cancel, "during the run"), truth_id)
+        if truth is not None:
+            if truth["Final"]:
                 return
-            if progress is not None and (sig["StepIndex"] + 1) % every == 0:
-                progress(sig["StepIndex"] + 1, n)
+            if progress is not None and (truth["StepIndex"] + 1) % every == 0:
+                progress(truth["StepIndex"] + 1, n)
+        if time.monotonic() > deadline:
+            raise HilError(f"the real-time run did not finish within {n * ts + slack:g} s")
 
 
 # -- the log back into a run record -----------------------------------------------------------------
@@ -465,10 +521,6 @@ def plant_summary(st: dict, ts: float) -> dict:
 
 
 # -- command line ----------------------------------------------------------------------------------
-def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt
-
-
 def add_parsers(sub) -> None:
     p = sub.add_parser("hil", help="HIL run of one controller: plant and firmware processes over CAN",
                        description="Run one controller with the plant emulator and the firmware as "
@@ -544,7 +596,7 @@ def result_files(res: HilResult, prefix: str = "") -> dict:
     from .commands import run_files   # noqa: PLC0415 - matplotlib only when writing
     files = {f"{prefix}{name}": w for name, w in run_files(res.record).items()}
     files[f"{prefix}hil.json"] = partial(write_json, doc=res.hil)
-    files[f"{prefix}{res.log_path.name}"] = lambda p, src=res.log_path: shutil.copyfile(src, p)
+    files[f"{prefix}{res.log_name}"] = res.write_log
     return files
 
 
@@ -569,15 +621,14 @@ def cmd_hil(args) -> int:
     spec = _spec(args, args.controller, {} if args.voltage is None else {"open_loop_voltage": args.voltage})
     bus_cfg = _bus(args)
     _check_out(args.out)
-    old = signal.signal(signal.SIGTERM, _raise_interrupt)
-    work = Path(tempfile.mkdtemp(prefix="x80hil-"))
+    old = signal.signal(signal.SIGTERM, raise_interrupt)
     bus_text = (f"-i {bus_cfg.interface} -c {bus_cfg.channel}" if bus_cfg is not None
                 else "a python-can-remote server on 127.0.0.1")
     print(f"x80hil hil: {spec.controller}, {args.clock} clock, over {bus_text}", file=sys.stderr,
           flush=True)
     try:
         res = run_hil(spec, args.clock, bus_cfg, args.log_format,
-                      progress=_progress(f"{args.controller} HIL {args.clock}"), workdir=work)
+                      progress=_progress(f"{args.controller} HIL {args.clock}"))
         _end_progress()
         write_outputs(args.out, result_files(res))
     except RuntimeError as exc:   # HilError, or the bus server not starting
@@ -585,7 +636,6 @@ def cmd_hil(args) -> int:
         raise ValueError(str(exc)) from None
     finally:
         signal.signal(signal.SIGTERM, old)
-        shutil.rmtree(work, ignore_errors=True)
     m, h = res.record.metrics(), res.hil
     print(f"{spec.controller}: crossed={m['crossed']} time={m['crossing_time_s']} "
           f"distance={m['distance_m']:.3f} m energy={m['energy_j']:.2f} J | {h['clock']} "
@@ -612,7 +662,7 @@ def cmd_demo(args) -> int:
     # named with -i/-c is shared, so one run at a time.
     jobs = 1 if bus_cfg is not None else min(args.jobs, len(specs))
     _check_out(args.out)
-    old = signal.signal(signal.SIGTERM, _raise_interrupt)
+    old = signal.signal(signal.SIGTERM, raise_interrupt)
     work = Path(tempfile.mkdtemp(prefix="x80hil-demo-"))
     cancel = threading.Event()
     records, results, hils = {}, {}, {}

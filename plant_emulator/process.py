@@ -43,6 +43,8 @@ class PlantShell(BusShell):
     idle_state, fault_state = wire.PLANT_IDLE, wire.PLANT_FAULT
     active_states = (wire.PLANT_RUNNING, wire.PLANT_COASTING)
     cleared_errors = ("ErrBadCommand", "ErrOverrun", "ErrLateCommand")   # ErrWatchdog: while coasting
+    inputs = tuple(wire.MOTOR_CMD)
+    bad_input_stat, bad_input_err = "bad_commands", "ErrBadCommand"
 
     def __init__(self, sc, bus, clock: str = "lockstep", command_wait: float = COMMAND_WAIT_S,
                  watchdog_s: float = WATCHDOG_S, heartbeat_s: float = HEARTBEAT_S,
@@ -93,14 +95,10 @@ class PlantShell(BusShell):
     # -- frames in ----------------------------------------------------------------------------
     def handle(self, msg) -> tuple[str, dict] | None:
         """Decode and act on one frame; returns what it was (None for a bad frame)."""
-        try:
-            name, sig = wire.decode(msg)
-        except wire.WireError:
-            self.stats["bad_frames"] += 1
-            if msg.arbitration_id in (wire.frame_id("MotorCmdLeft"), wire.frame_id("MotorCmdRight")):
-                self.stats["bad_commands"] += 1
-                self.err["ErrBadCommand"] = 1
+        frame = self.decode(msg)
+        if frame is None:
             return None
+        name, sig = frame
         if name in wire.MOTOR_CMD:
             m = wire.MOTOR_CMD.index(name)
             if sig["Counter"] == self.last_counter[m]:

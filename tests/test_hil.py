@@ -7,22 +7,26 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
+from collections import deque
 
 import can
 import cantools
 import numpy as np
 import pytest
 
-from hil import wire
+from firmware.can_shell import FirmwareShell
+from hil import hil_run, wire
 from hil.bus import BusConfig, port_open
 from hil.options import RunSpec
-from hil.hil_run import HilError, run_hil
+from hil.hil_run import Child, HilError, run_hil
 from hil.offline import run_offline
 from hil.record import MOTOR_COLUMNS, SHARED_COLUMNS
+from plant_emulator.process import PlantShell
 from plant_emulator.sensors import Sensors
 
-from conftest import VCAN, child_pids, processes_matching, wait_gone
+from conftest import VCAN, child_pids, leftovers, processes_matching, session_processes, wait_gone
 
 pytestmark = pytest.mark.hil
 
@@ -121,42 +125,236 @@ def test_realtime_run_on_the_wall_clock(bus_server, tmp_path):
     assert fw["step_time_us"]["p50"] > 0 and fw["deadline_misses"] is not None
     assert h["plant"]["tick_lateness_us"]["n"] == 100
     assert h["lost_total"] == 0
-    off = run_offline(spec.scenario()).metrics()
+    # What a loaded machine cannot change: the bookkeeping of both sides agrees, and the robot
+    # drove. (How far the energy moves with late commands depends on the load: the deterministic
+    # test of a lost feedback frame is test_lost_feedback_frame_keeps_the_loop_sane.)
+    assert res.record.n == 100
+    assert h["late_command_periods"] == h["plant"]["late_commands"]
+    assert fw["steps"] + fw["missed_feedback"] <= 100
+    m = res.record.metrics()
+    assert np.isfinite(m["energy_j"]) and m["energy_j"] > 0 and m["distance_m"] > 0
     if h["late_command_periods"] == 0:          # every command in time: the offline run exactly
-        assert res.record.metrics()["energy_j"] == pytest.approx(off["energy_j"], rel=1e-6)
-    else:
-        assert res.record.metrics()["energy_j"] == pytest.approx(off["energy_j"], rel=0.05)
+        off = run_offline(spec.scenario()).metrics()
+        assert m["energy_j"] == pytest.approx(off["energy_j"], rel=1e-6)
+
+
+@pytest.fixture
+def own_tempdir(tmp_path, monkeypatch):
+    """tempfile's folder for this test: whatever run_hil leaves in it is left behind."""
+    d = tmp_path / "tmp"
+    d.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(d))
+    return d
 
 
 @pytest.mark.timeout(120)
-def test_run_with_own_server_leaves_nothing_behind(tmp_path):
+def test_run_with_own_server_leaves_nothing_behind(own_tempdir):
     before = set(child_pids())
-    res = run_hil(RunSpec("open-loop", duration=1.0), "lockstep", workdir=tmp_path)
+    res = run_hil(RunSpec("open-loop", duration=1.0), "lockstep")      # no workdir: its own
     assert res.record.n == 50
+    assert res.log_path is None and res.log_name == "hil.blf"
+    res.write_log(own_tempdir.parent / "copy.blf")                      # the log, from memory
+    assert sum(1 for _ in can.LogReader(str(own_tempdir.parent / "copy.blf"))) == sum(res.counted.values())
     assert not port_open(_port(res))
     assert not wait_gone(set(child_pids()) - before)
+    assert not any(own_tempdir.iterdir()), list(own_tempdir.iterdir())
 
 
-@pytest.mark.timeout(120)
-def test_killed_firmware_fails_the_run_and_leaves_nothing_behind(tmp_path):
-    before = set(child_pids())
+def _signal_mid_run(name: str, signum: int, fraction: float):
+    """run_hil's on_started and progress hooks that send `signum` to the `name` process once the
+    run is `fraction` through; `seen` gets the children, and the step and time of the signal."""
     seen = {}
 
     def started(children):
         seen["children"] = children
 
-    def kill_firmware_mid_run(k, n):
-        if k >= n // 5 and "killed" not in seen:
-            fw = next(c for c in seen["children"] if c.name == "firmware")
-            os.kill(fw.proc.pid, signal.SIGKILL)
-            seen["killed"] = k
+    def progress(k, n):
+        if k >= n * fraction and "k" not in seen:
+            proc = next(c for c in seen["children"] if c.name == name).proc
+            os.kill(proc.pid, signum)
+            seen["k"], seen["t"] = k, time.monotonic()
 
+    return seen, started, progress
+
+
+def _assert_all_gone(children, before) -> None:
+    """The run's processes, any child of this process it started and its bus server's port."""
+    assert not wait_gone([c.proc.pid for c in children])
+    assert not wait_gone(set(child_pids()) - before)
+    args = children[0].proc.args
+    assert not port_open(int(args[args.index("-c") + 1].rstrip("/").rsplit(":", 1)[1]))
+
+
+@pytest.mark.timeout(120)
+def test_killed_firmware_fails_the_run_and_leaves_nothing_behind(tmp_path):
+    before = set(child_pids())
+    seen, started, kill_firmware = _signal_mid_run("firmware", signal.SIGKILL, 0.2)
     with pytest.raises(HilError, match="firmware process exited with code -9"):
         run_hil(RunSpec("pid"), "lockstep", workdir=tmp_path, on_started=started,
-                progress=kill_firmware_mid_run)
-    assert seen["killed"] < 700
-    assert not wait_gone([c.proc.pid for c in seen["children"]])
-    assert not wait_gone(set(child_pids()) - before)
+                progress=kill_firmware)
+    assert seen["k"] < 700
+    _assert_all_gone(seen["children"], before)
+
+
+@pytest.mark.timeout(60)
+def test_stalled_plant_faults_the_firmware_and_fails_the_run_fast(own_tempdir):
+    """The plant stops (SIGSTOP) mid-run: the firmware goes to its stale-feedback fault and keeps
+    sending zero commands, so frames keep coming but the run cannot go on. The run fails with
+    the firmware's fault well within the step timeout, and everything it started is gone,
+    its temporary folder too."""
+    before = set(child_pids())
+    seen, started, stop_plant = _signal_mid_run("plant_emulator", signal.SIGSTOP, 0.1)
+    with pytest.raises(HilError, match=r"the firmware faulted \(stale feedback\) at step \d+ of 700"):
+        run_hil(RunSpec("pid"), "lockstep", on_started=started, progress=stop_plant)
+    took = time.monotonic() - seen["t"]
+    assert took < hil_run.STEP_TIMEOUT_S, took          # the fault, not the timeout
+    _assert_all_gone(seen["children"], before)
+    assert not any(own_tempdir.iterdir()), list(own_tempdir.iterdir())
+
+
+@pytest.mark.timeout(30)
+def test_session_leak_check_sees_a_grandchild_and_its_port():
+    """conftest's session-end check finds a bus process however deep it was started (here a
+    grandchild in its own session, as a CLI run's bus server is) and the port it listens on."""
+    code = ("import socket, sys, time; s = socket.socket(); s.bind(('127.0.0.1', 0)); "
+            "s.listen(); print(s.getsockname()[1], flush=True); sys.stdout.close(); time.sleep(60)")
+    # The middle process starts the listener in a new session and exits: an orphan, no child of ours.
+    launcher = ("import subprocess, sys; p = subprocess.Popen([sys.executable, '-c', sys.argv[1], "
+                "'x80hil-leakcheck'], stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, "
+                "stderr=subprocess.DEVNULL, "
+                "start_new_session=True); print(p.pid, p.stdout.readline().decode().strip(), flush=True)")
+    out = subprocess.run([sys.executable, "-c", launcher, code], capture_output=True, text=True,
+                         timeout=20)
+    pid, port = map(int, out.stdout.split())
+    try:
+        assert pid not in child_pids()
+        assert pid in session_processes()
+        procs, ports = leftovers(timeout=0.2)
+        assert pid in procs and "x80hil-leakcheck" in procs[pid]
+        assert ports.get(pid) == [port]
+    finally:
+        os.kill(pid, signal.SIGKILL)
+    assert not wait_gone([pid])
+    assert pid not in leftovers(timeout=0.2)[0]
+
+
+class _Chatter:
+    """A reader that always has a frame: a process that keeps sending, the run going nowhere."""
+
+    def __init__(self, msg):
+        self.msg = msg
+
+    def get_message(self, timeout=None):
+        return self.msg
+
+
+class _Proc:
+    def __init__(self, rc=None):
+        self.rc = rc
+
+    def poll(self):
+        return self.rc
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("case", ["stuck-commands", "faulted", "realtime", "dead-process"])
+def test_runner_loops_end_while_frames_keep_coming(case, tmp_path):
+    """The runner's checks (timeout, liveness) run on every pass, not only when the bus is quiet."""
+    frame = {
+        "stuck-commands": wire.encode("MotorCmdLeft", Setpoint=0.0, Mode=0, Counter=3, StepIndex=3),
+        "faulted": wire.encode("FirmwareStatus", State=wire.FW_FAULT, Counter=1, DeadlineMisses=0,
+                               StepTimeUs=0, StepIndex=3, ErrStaleFeedback=1, ErrDeadlineMiss=0,
+                               ErrBadFeedback=0),
+        "realtime": wire.encode("TruthIndex", StepIndex=0, Coasting=0, Final=0, LateCommand=0,
+                                Counter=0, TMech=0.0),
+        "dead-process": wire.encode("PlantStatus", State=wire.PLANT_RUNNING, Counter=0, StepIndex=0,
+                                    WatchdogTrips=0, ErrWatchdog=0, ErrBadCommand=0, ErrOverrun=0,
+                                    ErrLateCommand=0),
+    }[case]
+    reader = _Chatter(frame)
+    children = [Child("firmware", _Proc(1 if case == "dead-process" else None), tmp_path / "e",
+                      tmp_path / "s")]
+    sent = []
+    expect = {"stuck-commands": r"no motor commands for step 0 within 0\.3 s",
+              "faulted": r"the firmware faulted \(stale feedback\) at step 0 of 10",
+              "realtime": r"the real-time run did not finish within 0\.5 s",
+              "dead-process": r"firmware process exited with code 1 at step 0 of 10"}[case]
+    t0 = time.monotonic()
+    with pytest.raises(HilError, match=expect):
+        if case == "realtime":
+            hil_run._wait_realtime(reader, children, 10, 0.02, None, None, slack=0.3)
+        else:
+            hil_run._clock_lockstep(reader, lambda name, **sig: sent.append(name), children, 10,
+                                    None, None, step_timeout=0.3)
+    assert time.monotonic() - t0 < 5.0
+    assert sent == []
+
+
+class _LoopBus:
+    """One end of an in-process bus: what the other end sends arrives here, in order."""
+
+    def __init__(self):
+        self.inbox, self.peer = deque(), None
+
+    def send(self, msg):
+        self.peer.inbox.append(msg)
+
+    def recv(self, timeout=None):
+        return self.inbox.popleft() if self.inbox else None
+
+
+def _shells_in_lockstep(sc, drop=()):
+    """The plant's and the firmware's shells in this process, in lockstep, every frame through an
+    in-process bus pair (the bus run without processes: deterministic). The feedback frames of
+    the periods in `drop` never reach the firmware. Returns (energy in J, the firmware's speed
+    estimates and commands (Q16) by the step index it stepped on, its statistics)."""
+    pbus, fbus = _LoopBus(), _LoopBus()
+    pbus.peer, fbus.peer = fbus, pbus
+    plant, fw = PlantShell(sc, pbus, "lockstep"), FirmwareShell(sc, fbus, "lockstep")
+    feedback = {wire.frame_id("EncoderFeedback"), wire.frame_id("CurrentFeedback")}
+    plant.start()
+    fw.start()
+    energy, speed, cmds = 0.0, {}, {}
+    for _ in range(sc.n_steps):
+        while (msg := fbus.recv()) is not None:
+            if msg.arbitration_id in feedback and wire.decode(msg)[1]["StepIndex"] in drop:
+                continue
+            fw.handle(msg)
+        k = fw.ready()
+        if k is not None:
+            fw.control(k)
+            speed[k], cmds[k] = tuple(fw.core.speed_q), tuple(fw.core.command_q)
+        while (msg := pbus.recv()) is not None:
+            plant.handle(msg)
+        plant.advance()
+        p = plant.plant
+        energy += sum(v * i for v, i in zip(p.applied, p.mean_current)) * sc.ts
+    return energy, speed, cmds, fw.stats
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("estimator, energy_rel", [("kalman", 0.02), ("difference", 0.1)])
+def test_lost_feedback_frame_keeps_the_loop_sane(estimator, energy_rel):
+    """One period's feedback never reaches the firmware: the next step spans two periods
+    (FirmwareCore.step(..., periods=2)), so the speed estimate and the commands stay those of the
+    undisturbed run, not a doubled speed and a PID braking at the rail for it. (Stepped as one
+    period, the speed estimate is off by about half (Kalman) or doubled (difference), the command
+    goes to the rail and the Kalman run's energy is 24 % off.)"""
+    sc = RunSpec("pid", estimator=estimator, duration=6.0).scenario()
+    lost = 150                                          # 3 s in: at the setpoint
+    e0, speed0, cmd0, st0 = _shells_in_lockstep(sc)
+    assert e0 == pytest.approx(run_offline(sc).metrics()["energy_j"], rel=1e-9)   # = offline
+    assert st0["missed_feedback"] == 0
+    e1, speed1, cmd1, st1 = _shells_in_lockstep(sc, drop={lost})
+    assert st1["missed_feedback"] == 1 and st1["steps"] == sc.n_steps - 1
+    assert lost not in speed1
+    limit_q = round(sc.voltage_limit * 65536)
+    for m in (0, 1):        # the first step after the gap: the plant has not diverged much yet
+        assert speed1[lost + 1][m] == pytest.approx(speed0[lost + 1][m], rel=0.15), m
+        assert abs(cmd1[lost + 1][m] - cmd0[lost + 1][m]) <= 0.15 * limit_q, m
+    # The PID on the raw count difference chatters between the rails (the speed is quantised to
+    # 11 % of the setpoint per count), so its energy moves by a few % with any one change.
+    assert e1 == pytest.approx(e0, rel=energy_rel)
 
 
 class Tap:
@@ -289,6 +487,7 @@ def test_cli_hil_writes_every_file(tmp_path):
     (["hil", "--controller", "pid", "-i", "virtual", "-c", "x"], "inside one process"),
     (["hil", "--controller", "pid", "--clock", "realtime", "-i", "nosuchbus", "-c", "x"], "unknown python-can interface"),
     (["hil", "--controller", "pid", "--out-missing-parent"], "does not exist"),
+    (["hil", "--controller", "pid", "--duration", "0.001"], "duration"),
     (["demo", "--terrain", "/nonexistent.json"], "terrain"),
 ])
 def test_bad_input_one_line_no_output(args, words, tmp_path):

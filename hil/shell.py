@@ -1,0 +1,131 @@
+"""What the two bus processes' shells share (plant_emulator/process.py, firmware/can_shell.py):
+frames out, the status heartbeat, the state, the runner's START/STOP, the poll loop with its
+guards and the main loop. A subclass names its status message and states, says what its status
+frame carries besides State/Counter/Err*, handles its own frames and runs its clock."""
+from __future__ import annotations
+
+import os
+import time
+
+from hil import wire
+
+
+class BusShell:
+    role = "process"            # in messages: "this plant runs lockstep"
+    status_message = ""         # the heartbeat's message name
+    idle_state = fault_state = 0
+    active_states: tuple = ()   # states in which the clock loop runs
+    cleared_errors: tuple = ()  # Err* flags that hold for one heartbeat only
+    # The frames this process acts on: one that does not decode counts as a bad input too.
+    inputs: tuple = ()
+    bad_input_stat, bad_input_err = "", ""
+
+    def __init__(self, bus, clock: str, heartbeat_s: float, idle_timeout: float, autostart: bool):
+        if clock not in wire.CLOCKS:
+            raise ValueError(f"unknown clock {clock!r}; choose from {', '.join(wire.CLOCKS)}")
+        self.bus, self.clock = bus, clock
+        self.heartbeat_s, self.idle_timeout, self.autostart = heartbeat_s, idle_timeout, autostart
+        self.state = self.idle_state
+        self.err: dict = {}
+        self.stats: dict = {}
+        self._hb_counter = 0
+        self._next_hb = 0.0
+        self._stop = False
+        self._parent = os.getppid()
+        self._last_runner_frame = time.monotonic()
+
+    # -- what a subclass says -----------------------------------------------------------------
+    def status_signals(self) -> dict:
+        """The status frame's signals besides State, Counter and the Err* flags."""
+        return {}
+
+    def handle(self, msg):
+        raise NotImplementedError
+
+    def start(self) -> None:
+        raise NotImplementedError
+
+    def lockstep(self) -> None:
+        raise NotImplementedError
+
+    def realtime(self) -> None:
+        raise NotImplementedError
+
+    def idle_error(self, quiet_s: float) -> str | None:
+        """Why to give up after `quiet_s` seconds without a frame from the runner (None: go on)."""
+        return None
+
+    # -- frames out ---------------------------------------------------------------------------
+    def send(self, name: str, **signals) -> None:
+        self.bus.send(wire.encode(name, **signals))
+
+    def heartbeat(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now < self._next_hb:
+            return
+        self._next_hb = now + self.heartbeat_s
+        self.send(self.status_message, State=self.state, Counter=self._hb_counter,
+                  **self.status_signals(), **self.err)
+        self._hb_counter = (self._hb_counter + 1) & 0xFF
+        for key in self.cleared_errors:
+            self.err[key] = 0
+
+    def set_state(self, state: int) -> None:
+        if state != self.state:
+            self.state = state
+            self.heartbeat(force=True)
+
+    # -- frames in ----------------------------------------------------------------------------
+    def decode(self, msg) -> tuple[str, dict] | None:
+        """(name, signals) of a frame; None for one that does not decode, counted in bad_frames,
+        and as a bad input (its statistic and Err flag) when it has an input's id."""
+        try:
+            return wire.decode(msg)
+        except wire.WireError:
+            self.stats["bad_frames"] += 1
+            if msg.arbitration_id in {wire.frame_id(name) for name in self.inputs}:
+                self.stats[self.bad_input_stat] += 1
+                self.err[self.bad_input_err] = 1
+            return None
+
+    def runner_control(self, sig: dict) -> None:
+        """A HilControl frame: STOP ends the run loop, START (for this clock) starts the run."""
+        self._last_runner_frame = time.monotonic()
+        if sig["Command"] == wire.CMD_STOP:
+            self._stop = True
+        elif sig["Command"] == wire.CMD_START and self.state == self.idle_state:
+            if sig["Clock"] != wire.CLOCKS[self.clock]:
+                self.set_state(self.fault_state)
+                raise RuntimeError(f"START for another clock ({sig['Clock']}); "
+                                   f"this {self.role} runs {self.clock}")
+            self.start()
+
+    def poll(self, timeout: float):
+        """Receive one frame (or time out) and handle it, keeping the heartbeat and the guards
+        going: the guards run on every pass, also while frames keep coming."""
+        self.heartbeat()
+        msg = self.bus.recv(timeout)
+        got = None if msg is None else self.handle(msg)
+        self.guards()
+        return got
+
+    def guards(self) -> None:
+        if os.getppid() != self._parent:
+            raise RuntimeError("parent process exited")
+        why = self.idle_error(time.monotonic() - self._last_runner_frame)
+        if why is not None:
+            raise RuntimeError(why)
+
+    # -- the main loop --------------------------------------------------------------------------
+    def run(self) -> dict:
+        self.heartbeat(force=True)
+        if self.autostart:
+            self.start()
+        clocked = self.lockstep if self.clock == "lockstep" else self.realtime
+        while not self._stop:
+            if self.state in self.active_states:
+                clocked()
+            else:
+                self.poll(0.02)
+        self.heartbeat(force=True)
+        return self.stats
