@@ -25,8 +25,9 @@ import time
 
 from firmware.fixedpoint import from_q
 from hil import wire
-from hil.offline import make_driver
+
 from hil.shell import BusShell
+from plant_emulator.driver import make_driver
 from plant_emulator.model import S, Plant
 from plant_emulator.observe import sample
 from plant_emulator.sensors import Sensors
