@@ -25,7 +25,6 @@ import time
 
 from firmware.fixedpoint import from_q
 from hil import wire
-
 from hil.shell import BusShell
 from plant_emulator.driver import make_driver
 from plant_emulator.model import S, Plant
