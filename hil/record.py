@@ -99,18 +99,28 @@ def read_timeseries(path: str | Path) -> dict[str, np.ndarray]:
 
 def write_outputs(out_dir: str | Path, files: dict[str, callable]) -> None:
     """Write a run's files all or nothing: each writer fills a file in a temporary folder beside
-    out_dir, and only when every one succeeded are they moved into out_dir."""
+    out_dir, and only when every one succeeded are they moved into out_dir. Missing parent
+    folders are made (and removed again if the write fails)."""
     out = Path(out_dir)
-    parent = out.resolve().parent
     if out.exists() and not out.is_dir():
         raise OSError(f"output path {out} exists and is not a folder")
+    parent = out.absolute().parent
+    missing = []
+    while not parent.exists():
+        missing.append(parent)
+        parent = parent.parent
     if not parent.is_dir():
-        raise OSError(f"cannot write to {out}: folder {parent} does not exist")
+        raise OSError(f"cannot write to {out}: {parent} is not a folder")
     if not os.access(parent, os.W_OK) or (out.exists() and not os.access(out, os.W_OK)):
         raise OSError(f"cannot write to {out}: permission denied")
+    made = []
     try:
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=parent))
+        for folder in reversed(missing):
+            folder.mkdir()
+            made.append(folder)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.absolute().parent))
     except OSError as exc:
+        _remove_empty(made)
         raise OSError(f"cannot write to {out}: {exc.strerror}") from None
     try:
         for name, writer in files.items():   # names may hold sub-folders: "pid/run.json"
@@ -119,8 +129,19 @@ def write_outputs(out_dir: str | Path, files: dict[str, callable]) -> None:
         for name in files:
             (out / name).parent.mkdir(parents=True, exist_ok=True)
             os.replace(tmp / name, out / name)
-    finally:
+    except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        _remove_empty(made)
+        raise
+    shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _remove_empty(folders) -> None:
+    for folder in reversed(folders):
+        try:
+            folder.rmdir()
+        except OSError:
+            pass
 
 
 def write_json(path: Path, doc: dict) -> None:

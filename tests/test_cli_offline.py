@@ -111,10 +111,16 @@ def test_unwritable_output_folder(tmp_path, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("x")
     assert run_cli("sim", "--controller", "pid", "--duration", "0.1", "--out", blocker / "run") == 2
-    assert "does not exist" in capsys.readouterr().err
+    assert "is not a folder" in capsys.readouterr().err
     assert run_cli("sim", "--controller", "pid", "--duration", "0.1", "--out", blocker) == 2
     assert "is not a folder" in capsys.readouterr().err
     assert blocker.read_text() == "x"
+
+
+def test_missing_parent_folders_are_made(tmp_path):
+    out = tmp_path / "runs" / "today" / "pid"
+    assert run_cli("sim", "--controller", "pid", "--duration", "0.2", "--out", out) == 0
+    assert (out / "run.json").exists()
 
 
 def test_failed_write_leaves_no_partial_output(tmp_path, monkeypatch):
@@ -122,9 +128,9 @@ def test_failed_write_leaves_no_partial_output(tmp_path, monkeypatch):
     def boom(rec, path):
         raise OSError("disk full")
     monkeypatch.setattr(commands, "plot_run", boom)
-    out = tmp_path / "run"
+    out = tmp_path / "runs" / "run"
     assert run_cli("sim", "--controller", "pid", "--duration", "0.2", "--out", out) == 2
-    assert not out.exists() and list(tmp_path.iterdir()) == []
+    assert list(tmp_path.iterdir()) == []      # not even the parent folder it made
 
 
 def test_console_command_runs():

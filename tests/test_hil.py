@@ -486,14 +486,12 @@ def test_cli_hil_writes_every_file(tmp_path):
     (["hil", "--controller", "pid", "-c", "vcan0"], "without -i"),
     (["hil", "--controller", "pid", "-i", "virtual", "-c", "x"], "inside one process"),
     (["hil", "--controller", "pid", "--clock", "realtime", "-i", "nosuchbus", "-c", "x"], "unknown python-can interface"),
-    (["hil", "--controller", "pid", "--out-missing-parent"], "does not exist"),
+    (["hil", "--controller", "pid", "--out", "/dev/null/out"], "is not a folder"),
     (["hil", "--controller", "pid", "--duration", "0.001"], "duration"),
     (["demo", "--terrain", "/nonexistent.json"], "terrain"),
 ])
 def test_bad_input_one_line_no_output(args, words, tmp_path):
-    if "--out-missing-parent" in args:
-        args = [a for a in args if a != "--out-missing-parent"] + ["--out", str(tmp_path / "no" / "out")]
-    elif "--out" not in args:
+    if "--out" not in args:
         args = args + ["--out", str(tmp_path / "out")]
     before = set(child_pids())
     r = _x80hil(*args)
