@@ -1,29 +1,23 @@
 """The `x80hil` command. Each subcommand lives in the module that does the work and registers
-itself here through `add_parser(subparsers)`; errors the user can fix print one line and exit 2."""
+itself here through `add_parsers(subparsers)`; errors the user can fix print one line and exit 2."""
 from __future__ import annotations
 
 import argparse
 import sys
 
+from tools import gains
+
 from . import commands, hil_run
 
-COMMAND_MODULES = [commands, hil_run]
-
-from tools import gains as _gains  # noqa: E402
-
-COMMAND_MODULES.append(_gains)
-
-
-class UserError(Exception):
-    """Bad input: printed as one line, exit status 2."""
+COMMAND_MODULES = [commands, hil_run, gains]
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="x80hil",
         description="Hardware-in-the-loop emulation of the Dr Robot X80 drive: offline and CAN bus "
-                    "runs of open-loop, PID and predictive controllers across terrain, gain-table "
-                    "generation and deployment.")
+                    "runs of open-loop, PID and predictive controllers across terrain, and DMC "
+                    "gain-table generation.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in COMMAND_MODULES:
         module.add_parsers(sub)
@@ -37,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("x80hil: interrupted", file=sys.stderr)
         return 130
-    except (UserError, ValueError, OSError) as exc:
+    except (ValueError, OSError) as exc:   # bad input, unwritable output: one line
         print(f"x80hil {args.command}: error: {exc}", file=sys.stderr)
         return 2
 
