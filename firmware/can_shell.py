@@ -168,9 +168,7 @@ class FirmwareShell(BusShell):
             if last_release is not None:
                 self.stats["period_ns"].append(int((woke - last_release) * 1e9))
             last_release = woke
-            # Drain what arrived up to the release, without waiting.
-            while self.poll(0.0) is not None:
-                pass
+            self.drain()     # what arrived up to the release
             if self.state == wire.FW_FAULT or self.check_stale():
                 self._zero()
             else:

@@ -109,6 +109,14 @@ class BusShell:
         self.guards()
         return got
 
+    def drain(self) -> None:
+        """Handle every frame already received, without waiting (bad frames included: they are
+        counted and skipped, and the draining goes on)."""
+        self.heartbeat()
+        while (msg := self.bus.recv(0.0)) is not None:
+            self.handle(msg)
+        self.guards()
+
     def guards(self) -> None:
         if os.getppid() != self._parent:
             raise RuntimeError("parent process exited")

@@ -20,6 +20,7 @@ from firmware.can_shell import FirmwareShell
 from hil import hil_run, wire
 from hil.bus import BusConfig, port_open
 from hil.options import RunSpec
+from hil.scenario import make_scenario
 from hil.hil_run import Child, HilError, run_hil
 from hil.offline import run_offline
 from hil.record import MOTOR_COLUMNS, SHARED_COLUMNS
@@ -548,3 +549,20 @@ def test_demo_prints_the_table_of_every_controller(tmp_path):
         assert row["energy_j"] == pytest.approx(row["offline_energy_j"], rel=1e-6)
         assert row["crossed"] == row["offline_crossed"]
     assert (out / "overlay.png").is_file() and (out / "compare.md").is_file()
+
+
+@pytest.mark.timeout(30)
+def test_drain_goes_on_past_a_bad_frame():
+    """The real-time firmware drains its inbox at each release; a frame that does not decode is
+    counted and skipped, and the feedback behind it is still taken."""
+    sc = make_scenario("pid")
+    bus, peer = _LoopBus(), _LoopBus()
+    bus.peer, peer.peer = peer, bus
+    fw = FirmwareShell(sc, bus, "realtime")
+    bad = wire.encode("EncoderFeedback", CountsLeft=1, CountsRight=1, StepIndex=0)
+    bad.data = bad.data[:3]                                  # truncated: does not decode
+    bus.inbox.extend([bad, wire.encode("EncoderFeedback", CountsLeft=5, CountsRight=6, StepIndex=7),
+                      wire.encode("CurrentFeedback", AdcLeft=10, AdcRight=11, StepIndex=7)])
+    fw.drain()
+    assert fw.stats["bad_frames"] == 1 and fw.stats["bad_feedback"] == 1
+    assert fw.enc == (7, (5, 6)) and fw.cur == (7, (10, 11)) and fw.ready() == 7
