@@ -461,7 +461,8 @@ def record_from_truth(sc, groups) -> tuple[RunRecord, dict]:
         g = rows[k]
         smp = Sample(k * sc.ts + g["t_offset"], g["s"], g["omega"] * m_per_rad, terrain.slope_deg(g["s"]), g["xi"],
                      g["omega"], g["t_mech"])
-        fill_row(rec, k, smp, (g["va_l"], g["va_r"]), (g["ia_l"], g["ia_r"]), ka)
+        fill_row(rec, k, smp, (g["va_l"], g["va_r"]), (g["ia_l"], g["ia_r"]))
+    rec.derive(ka)
     rec.meta["final_s_m"] = final["s"]
     rec.meta["truth_precision"] = "float32"
     info = {"late_command_periods": sum(rows[k]["late"] for k in range(n)),

@@ -32,30 +32,16 @@ def run_meta(sc: Scenario) -> dict:
     }
 
 
-def record_row(rec: RunRecord, k: int, smp: Sample, plant: Plant) -> None:
-    """Row k: the sample taken at the start of period k and the plant's means over it."""
-    fill_row(rec, k, smp, plant.applied, plant.mean_current, plant.params.motor_constant)
-
-
-def fill_row(rec: RunRecord, k: int, smp: Sample, applied, mean_current, ka: float) -> None:
-    """Row k from a sample and the applied voltages and mean currents over period k (a bus run
-    calls this with the values of the plant's truth frames)."""
-    sh, mo = rec.shared, rec.motor
+def fill_row(rec: RunRecord, k: int, smp: Sample, applied, mean_current) -> None:
+    """Row k from the sample at the start of period k and the applied voltages and mean currents
+    over it (a bus run calls this with the values of the plant's truth frames); after the last
+    row, `rec.derive` completes the record."""
+    sh = rec.shared
     sh["t"][k], sh["s"][k], sh["v"][k] = smp.t, smp.s, smp.v
     sh["alpha_deg"][k], sh["xi"][k] = smp.alpha_deg, smp.xi
-    # At the limit within two Q16 steps: the firmware rounds its limits down (fixedpoint.floor_q).
-    limit = rec.meta["voltage_limit_v"] - 2.0 ** -15
-    for m in (0, 1):
-        va, ia = applied[m], mean_current[m]
-        mo["omega"][k, m] = smp.omega
-        mo["e_a"][k, m] = ka * smp.omega
-        mo["t_mech"][k, m] = smp.t_mech
-        mo["p_out"][k, m] = smp.t_mech * smp.omega
-        mo["v_a"][k, m] = va
-        mo["i_a"][k, m] = ia
-        mo["p_in"][k, m] = va * ia
-        mo["t_em"][k, m] = ka * ia
-        rec.saturated[k, m] = abs(va) >= limit
+    rec.omega[k], rec.t_mech[k] = smp.omega, smp.t_mech
+    rec.motor["v_a"][k] = applied
+    rec.motor["i_a"][k] = mean_current
 
 
 def run_offline(sc: Scenario, progress=None) -> RunRecord:
@@ -72,8 +58,9 @@ def run_offline(sc: Scenario, progress=None) -> RunRecord:
         cmd = fw.step(counts, adc)
         rec.step_time_ns[k] = clock() - t0
         driver.step(from_q(cmd[0]), from_q(cmd[1]))
-        record_row(rec, k, smp, plant)
+        fill_row(rec, k, smp, plant.applied, plant.mean_current)
         if progress is not None:
             progress(k + 1, sc.n_steps)
     rec.meta["final_s_m"] = plant.x[S]
+    rec.derive(sc.params.motor_constant)
     return rec

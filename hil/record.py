@@ -35,8 +35,24 @@ class RunRecord:
         self.meta = dict(meta)
         self.shared = {c: np.zeros(n_steps) for c in SHARED_COLUMNS}
         self.motor = {c: np.zeros((n_steps, 2)) for c in MOTOR_COLUMNS}
+        # Filled per step: the shared columns, omega and t_mech (one chassis: the same for both
+        # motors), v_a and i_a; `derive` computes the rest at the end, for every row at once.
+        self.omega = np.zeros(n_steps)
+        self.t_mech = np.zeros(n_steps)
         self.step_time_ns = np.zeros(n_steps, dtype=np.int64)
         self.saturated = np.zeros((n_steps, 2), dtype=bool)
+
+    def derive(self, ka: float) -> None:
+        """The columns that follow from the filled ones (ka: the motor constant)."""
+        mo = self.motor
+        mo["omega"][:] = self.omega[:, None]
+        mo["t_mech"][:] = self.t_mech[:, None]
+        mo["e_a"][:] = ka * mo["omega"]
+        mo["p_out"][:] = mo["t_mech"] * mo["omega"]
+        mo["p_in"][:] = mo["v_a"] * mo["i_a"]
+        mo["t_em"][:] = ka * mo["i_a"]
+        # At the limit within two Q16 steps: the firmware rounds its limits down (floor_q).
+        self.saturated[:] = np.abs(mo["v_a"]) >= self.meta["voltage_limit_v"] - 2.0 ** -15
 
     # -- metrics -----------------------------------------------------------------------------
     def metrics(self) -> dict:

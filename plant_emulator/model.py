@@ -58,20 +58,25 @@ class DriveModel:
         a[S, OMEGA] = self.m_per_rad
         a[Q_L, I_L] = a[Q_R, I_R] = 1.0
         self.a, self.b = a, b
-        # Per segment: its span (the first and last extend without end) and slope; the segment of
-        # the last call is tried first.
+        # Per segment: its span (the first and last extend without end) and the load's rolling and
+        # gravity terms; the segment of the last call is tried first.
         bounds = [-math.inf, *terrain.boundaries_m, math.inf]
         self._spans = tuple(zip(bounds[:-1], bounds[1:]))
-        self._slopes = tuple(math.radians(a) for a in terrain.slopes_deg)
+        self._terms = tuple(p.load_torque_terms(math.radians(a)) for a in terrain.slopes_deg)
         self._seg = 0
 
-    def road_torque(self, s: float, v: float) -> float:
-        """Load torque on each motor (N*m) without the inertial term: slope and rolling resistance."""
+    def segment(self, s: float) -> int:
+        """Index of the terrain segment under distance s (as Terrain.segment_index, cached)."""
         i = self._seg
         lo, hi = self._spans[i]
         if not lo <= s < hi:
             i = self._seg = self.terrain.segment_index(s)
-        return self.params.motor_load_torque(self._slopes[i], math.tanh(v / self.params.rolling_smoothing_speed))
+        return i
+
+    def road_torque(self, s: float, v: float) -> float:
+        """Load torque on each motor (N*m) without the inertial term: slope and rolling resistance."""
+        rolling, gravity = self._terms[self.segment(s)]
+        return self.params.through_gearbox(rolling * math.tanh(v / self.params.rolling_smoothing_speed) + gravity)
 
     def derivatives(self, x, v_left: float, v_right: float) -> np.ndarray:
         d = self.road_torque(x[S], x[OMEGA] * self.m_per_rad)
@@ -144,7 +149,10 @@ class Plant:
             return True
         s = self.x[S]
         reach = abs(v) * self.ts + 0.01   # 1 cm covers any acceleration within one period
-        return any(abs(b - s) <= reach for b in self._boundaries)
+        for b in self._boundaries:
+            if -reach <= b - s <= reach:
+                return True
+        return False
 
     def _advance(self, rows, h: float, vl: float, vr: float) -> tuple[float, float]:
         x = self.x

@@ -24,5 +24,5 @@ class Sample(NamedTuple):
 def sample(plant: Plant) -> Sample:
     x, model, p = plant.x, plant.model, plant.params
     domega, t_mech = model.load_terms(x)
-    return Sample(plant.t, x[S], plant.speed, plant.terrain.slope_deg(x[S]),
+    return Sample(plant.t, x[S], plant.speed, plant.terrain.slopes_deg[model.segment(x[S])],
                   domega * model.m_per_rad / p.gravity, x[OMEGA], t_mech)

@@ -89,12 +89,20 @@ class RobotParams:
 
     def motor_load_torque(self, slope_rad: float, rolling_factor: float = 1.0) -> float:
         """Road load on each motor (N*m), eq 4 without its inertial term: slope plus rolling
-        resistance times rolling_factor (tanh(v/v0) in the plant, 1 when moving forward). Where
-        the wheel drives the motor (negative torque) the gearbox passes overrun_efficiency of the
-        wheel torque instead of 1/gearbox_efficiency."""
-        t = self.load_torque_scale * (self.rolling_coefficient * math.cos(slope_rad) * rolling_factor
-                                      + math.sin(slope_rad))
-        return t if t >= 0 else t * self.gearbox_efficiency * self.overrun_efficiency
+        resistance times rolling_factor (tanh(v/v0) in the plant, 1 when moving forward)."""
+        rolling, gravity = self.load_torque_terms(slope_rad)
+        return self.through_gearbox(rolling * rolling_factor + gravity)
+
+    def load_torque_terms(self, slope_rad: float) -> tuple[float, float]:
+        """The rolling (at full speed) and the gravity part of eq 4's road load on a slope, as
+        eq 4 writes them (divided by eta)."""
+        k = self.load_torque_scale
+        return k * self.rolling_coefficient * math.cos(slope_rad), k * math.sin(slope_rad)
+
+    def through_gearbox(self, torque: float) -> float:
+        """Eq 4's load as the motor sees it: where the wheel drives the motor (negative torque)
+        the gearbox passes overrun_efficiency of the wheel torque instead of 1/gearbox_efficiency."""
+        return torque if torque >= 0 else torque * self.gearbox_efficiency * self.overrun_efficiency
 
     @property
     def meters_per_motor_radian(self) -> float:

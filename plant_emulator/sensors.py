@@ -17,24 +17,28 @@ from .params import RobotParams
 class Sensors:
     def __init__(self, params: RobotParams, seed: int):
         self.p = params
-        self.counts_per_rad = params.encoder_counts_per_rev / (2.0 * math.pi)
+        self.counts_per_meter = params.counts_per_meter
+        self.modulus = params.encoder_modulus
+        self._adc = (params.current_adc_counts_per_amp, params.current_adc_offset,
+                     params.current_adc_noise, params.current_adc_full_scale)
         self.rng = np.random.default_rng(seed)
         self._noise = []          # unit normals drawn in blocks (one draw per step is slow)
 
     def encoder(self, s: float) -> int:
-        theta = s / self.p.wheel_radius
-        return math.floor(theta * self.counts_per_rad) % self.p.encoder_modulus
+        return math.floor(s * self.counts_per_meter) % self.modulus
 
     def current_adc(self, currents: tuple[float, float]) -> tuple[int, int]:
-        p = self.p
-        if len(self._noise) < 2:
-            self._noise = self.rng.standard_normal(1024).tolist()[::-1]
-        out = []
-        for i in currents:
-            ad = round(abs(i) * p.current_adc_counts_per_amp + p.current_adc_offset
-                       + self._noise.pop() * p.current_adc_noise)
-            out.append(min(max(ad, 0), p.current_adc_full_scale))
-        return out[0], out[1]
+        """Readings of the two currents. The runners pass each motor's mean current over the
+        period that just ended: the emulated ADC averages over the period (an assumption: how
+        the real board samples is not known)."""
+        scale, offset, sigma, full = self._adc
+        noise = self._noise
+        if len(noise) < 2:
+            noise = self._noise = self.rng.standard_normal(1024).tolist()[::-1]
+        left = round(abs(currents[0]) * scale + offset + noise.pop() * sigma)
+        right = round(abs(currents[1]) * scale + offset + noise.pop() * sigma)
+        return (0 if left < 0 else full if left > full else left,
+                0 if right < 0 else full if right > full else right)
 
     def read(self, s: float, currents: tuple[float, float]) -> tuple[tuple[int, int], tuple[int, int]]:
         """(encoder counts, current ADC readings) per motor."""
