@@ -67,7 +67,7 @@ def time_osqp(cfg, rows):
         wall[k] = time.perf_counter() - t0
         solve[k] = qp.solve_time_s
         x = qp.a @ x + qp.b * min(max(u, -qp.vlim), qp.vlim) + qp.e * d[0]
-    return solve * 1e6, wall * 1e6
+    return solve * 1e6, wall * 1e6, qp.unsolved
 
 
 def main() -> int:
@@ -86,9 +86,10 @@ def main() -> int:
         fw[name] = float(np.median(t))
         print(f"firmware {name} step: median {np.median(t):.1f} us, p90 {np.percentile(t, 90):.1f} us "
               f"(target median < 50 us)")
-    solve, wall = time_osqp(make_scenario("mpc-qp").firmware_config(), rows)
+    solve, wall, unsolved = time_osqp(make_scenario("mpc-qp").firmware_config(), rows)
     print(f"OSQP (voltage model, same problem, warm started): solve median {np.median(solve):.0f} us, "
-          f"p90 {np.percentile(solve, 90):.0f} us; wall of solve() median {np.median(wall):.0f} us")
+          f"p90 {np.percentile(solve, 90):.0f} us; wall of solve() median {np.median(wall):.0f} us; "
+          f"{unsolved} of {len(solve)} solves stopped before OSQP's tolerance")
     print(f"ratio OSQP solve / firmware dmc-voltage step: {np.median(solve) / fw['dmc-voltage']:.0f}x "
           f"(wall: {np.median(wall) / fw['dmc-voltage']:.0f}x; target >= 100x)")
     params = load_params()

@@ -56,9 +56,6 @@ class Terrain:
     def segment_index(self, s: float) -> int:
         return min(max(bisect.bisect_right(self._starts, s) - 1, 0), len(self.lengths_m) - 1)
 
-    def slope_rad(self, s: float) -> float:
-        return self._slopes_rad[self.segment_index(s)]
-
     def slope_deg(self, s: float) -> float:
         return self.slopes_deg[self.segment_index(s)]
 
