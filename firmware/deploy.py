@@ -13,22 +13,87 @@ on both channels. Link loss: LINK_LOSS_PERIODS sensor periods without a motor pa
 Everything is logged: every chunk of bytes either way with its time (`RawLog`), and one
 `StepLog` row per control step, from which the runner builds the run record and `replay`
 re-runs the core.
+
+Experiments: `identification_schedule` is the open-loop excitation of `x80hil deploy
+--experiment identify` (pure: period index to voltage), and `ScheduleController` plays it as the
+core's controller, so that it runs through the same loop, limits, log and shutdown as any
+controller (and the core's estimator sees the voltage it applies).
 """
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from hil.errors import RunFailed
 from hil.pms5005 import codec
 from hil.pms5005.link import Link
 
+from .config import MODE_VOLTAGE
 from .core import FirmwareCore
 from .encoder import counter_delta
-from .fixedpoint import from_q
+from .fixedpoint import from_q, to_q
 
 LINK_LOSS_PERIODS = 10          # 0.5 s at 20 Hz: the driver's own 2 s is too long for a robot
+
+
+EXPERIMENTS = ("identify",)
+IDENTIFY_MIN_DURATION_S = 7.5          # the rest and one direction's phases
+IDENTIFY_DEFAULT_VOLTAGE = 6.0         # V: about 0.45 m/s with the assumed X80 set
+# One direction of the identification cycle, in seconds at a fraction of the amplitude: a low
+# and a high step (two steady speeds separate viscous damping from rolling resistance, the
+# rises give the inertia), a coast (deceleration by the road load alone, current zero), a PRBS
+# between 30 % and 100 % (bits of IDENTIFY_BIT_S, around the mechanical time constant of about
+# 0.13 s: the dynamics at many frequencies, never through standstill), and a coast again. The
+# next direction mirrors it, so the robot ends near where it started.
+IDENTIFY_STEPS = ((0.4, 1.5), (1.0, 1.5), (0.0, 1.0))
+IDENTIFY_PRBS = (16, 0.3, 1.0)          # bits, low and high level
+IDENTIFY_BIT_S = 0.15
+IDENTIFY_COAST_S = 1.0
+IDENTIFY_REST_S = 0.5                   # at rest first: the current AD's zero, the start at rest
+
+
+def identification_schedule(ts: float, duration: float, amplitude: float, seed: int = 0) -> list[float]:
+    """The armature voltage per period, the same for both wheels (the robot drives straight), for
+    `duration` seconds at period `ts`: at rest, then the cycle of IDENTIFY_STEPS, PRBS and coast
+    forwards and backwards, repeated (each repetition with the next PRBS bits), and at rest for
+    the last IDENTIFY_REST_S. |V| <= amplitude throughout. The PRBS is a 7-bit maximal-length
+    LFSR (x^7 + x^6 + 1) started from state seed % 127 + 1: deterministic, no random source."""
+    n = round(duration / ts)
+    rest = [0.0] * round(IDENTIFY_REST_S / ts)
+    out = list(rest)
+    state = seed % 127 + 1
+    bits, low, high = IDENTIFY_PRBS
+    bit_len = max(1, round(IDENTIFY_BIT_S / ts))
+    direction = 1.0
+    while len(out) < n:
+        for fraction, seconds in IDENTIFY_STEPS:
+            out += [direction * fraction * amplitude] * round(seconds / ts)
+        for _ in range(bits):
+            bit = ((state >> 6) ^ (state >> 5)) & 1
+            state = ((state << 1) | bit) & 0x7F
+            out += [direction * (high if bit else low) * amplitude] * bit_len
+        out += [0.0] * round(IDENTIFY_COAST_S / ts)
+        direction = -direction
+    out = out[:n]
+    out[max(0, n - len(rest)):] = rest[:n]
+    return out
+
+
+class ScheduleController:
+    """A firmware `Controller` that plays a voltage schedule, one entry per period (both motors
+    alike), then 0 V. The core calls it for motor 0 then motor 1 each step."""
+    mode = MODE_VOLTAGE
+
+    def __init__(self, volts: Sequence[float]):
+        self.schedule_q = [to_q(v) for v in volts]
+        self.k = 0
+
+    def update(self, motor: int, speed_q: int, current_q: int, distance_counts: int) -> int:
+        u = self.schedule_q[self.k] if self.k < len(self.schedule_q) else 0
+        if motor == 1:
+            self.k += 1
+        return u
 
 
 @dataclass(frozen=True)

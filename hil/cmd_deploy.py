@@ -16,6 +16,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -25,13 +26,18 @@ import numpy as np
 
 from firmware.core import FirmwareCore
 from firmware.deploy import (
+    EXPERIMENTS,
+    IDENTIFY_DEFAULT_VOLTAGE,
+    IDENTIFY_MIN_DURATION_S,
     LINK_LOSS_PERIODS,
     Limits,
     Pms5005Host,
     RawLog,
+    ScheduleController,
     StepLog,
     Wiring,
     deploy,
+    identification_schedule,
     pwm_command,
     shutdown_frames,
     startup_frames,
@@ -41,6 +47,7 @@ from firmware.node import FirmwareShell
 from hil.pms5005 import codec
 from hil.pms5005.link import Link, PtyBoardLink, SerialLink, UdpBoardLink, UdpClientLink
 from plant_emulator.board import HOST_TIMEOUT_S, BoardSetup, Pms5005Board, serve
+from plant_emulator.terrain import Terrain
 
 from .bus import wire
 from .bus.config import BusConfig, add_bus_args, config_from_args, open_bus, shutdown_bus
@@ -59,6 +66,8 @@ from .record import RunRecord, write_bytes, write_json, write_text
 from .scenario import DEFAULT_TS, Scenario, make_scenario, preset_scenario
 
 BOARD_PERIOD_S = 0.05           # the PMS5005's sensor stream: 20 Hz (x80-facts 2.8)
+# The ground of an experiment (`--experiment identify`): level, and long enough for any run.
+LEVEL = Terrain("level", (1000.0,), (0.0,))
 
 
 def add_parsers(sub: Any) -> None:
@@ -91,6 +100,13 @@ def add_parsers(sub: Any) -> None:
                    help="print the frames the start and the stop would send, and send nothing")
     add_bus_args(p)   # -i/-c: a CAN motor board that speaks hil/bus/x80hil.dbc, at its 20 ms period
     add_run_choice(p)
+    # A third member of add_run_choice's required either-or group (argparse keeps the group list).
+    p._mutually_exclusive_groups[-1].add_argument(
+        "--experiment", choices=EXPERIMENTS,
+        help="an open-loop experiment instead of a controller: identify = voltage steps, a PRBS "
+             "and coasting, forwards and backwards, on level ground, at most --voltage-limit "
+             f"(default {IDENTIFY_DEFAULT_VOLTAGE:g} V), for --duration (at least "
+             f"{IDENTIFY_MIN_DURATION_S:g} s; 30 s or more for `x80hil identify`)")
     p.add_argument("--out", default=None, help="output folder (needed unless --dry-run)")
     p.add_argument("--voltage-limit", type=float, default=None,
                    help="|V| per wheel (none: the controller's own limit)")
@@ -168,21 +184,44 @@ def cmd_board(args: argparse.Namespace) -> int:
 
 
 # -- deploy -----------------------------------------------------------------------------------------
+def experiment_scenario(kw: dict[str, Any]) -> Scenario:
+    """The scenario an experiment deploys (the image of open loop, whose controller the schedule
+    replaces; on level ground): from the scenario settings, as deploy.json keeps them."""
+    kw = {k: v for k, v in kw.items() if k != "terrain"}
+    return replace(make_scenario("open-loop", **kw, label="identify"), terrain=LEVEL)
+
+
+def experiment_schedule(sc: Scenario, amplitude: float) -> list[float]:
+    return identification_schedule(sc.ts, sc.duration, amplitude, sc.seed)
+
+
 def deploy_scenario(args: argparse.Namespace, ts: float) -> Scenario:
+    if getattr(args, "experiment", None) is not None:
+        if args.terrain != "ditch":
+            raise InputError("--experiment identify runs on level ground: leave --terrain out")
+        sc = experiment_scenario({**scenario_args(args), "ts": ts, "command_delay": args.command_delay / 1000})
+        if sc.duration < IDENTIFY_MIN_DURATION_S:
+            raise InputError(f"--duration {sc.duration:g} s is too short for --experiment identify "
+                             f"(at least {IDENTIFY_MIN_DURATION_S:g} s)")
+        return sc
     sc = scenario_from_args(args, ts=ts, command_delay=args.command_delay / 1000)
     if CONTROLLERS[sc.controller].node_module != "firmware":
         raise InputError(f"{sc.controller} is a host-side yardstick, not firmware: deploy runs firmware controllers")
     return sc
 
 
-def cmd_deploy(args: argparse.Namespace) -> int:
+def cmd_deploy(args: argparse.Namespace, link: Link | None = None) -> int:
+    """`link`: a board link already open (tests: plant_emulator.board.InProcessLink) instead of
+    --port or --udp."""
     bus_cfg = config_from_args(args)
     links = [name for name, given in (("--port", args.port), ("--udp", args.udp), ("--dry-run", args.dry_run),
                                       ("-i/-c", bus_cfg)) if given]
-    if len(links) != 1:
+    if len(links) != (0 if link is not None else 1):
         raise InputError("say where the board is: exactly one of --port, --udp, -i/-c (or --dry-run)"
                          + (f"; got {', '.join(links)}" if links else ""))
     if bus_cfg is not None:
+        if args.experiment is not None:
+            raise InputError("--experiment runs on a PMS5005 board (--port or --udp)")
         return deploy_can(args, bus_cfg)
     sc = deploy_scenario(args, BOARD_PERIOD_S)
     wiring = _wiring(args)
@@ -198,14 +237,23 @@ def cmd_deploy(args: argparse.Namespace) -> int:
         raise InputError("--out is needed (unless --dry-run)")
     check_output_folder(args.out)
     limit = sc.voltage_limit if args.voltage_limit is None else args.voltage_limit
+    if args.experiment is not None and args.voltage_limit is None:
+        limit = min(IDENTIFY_DEFAULT_VOLTAGE, sc.params.battery_voltage)
     if not 0 < limit <= sc.params.battery_voltage:
         raise InputError(f"--voltage-limit must be in (0, {sc.params.battery_voltage:g}] V, got {limit}")
     limits = Limits(limit, args.ramp, args.max_speed)
     image = scenario_image(sc)
     loaded = load_image_files(image, source=f"image of {sc.label}")
-    core = FirmwareCore(loaded.config, CONTROLLERS[loaded.controller].factory(loaded.config))
+    experiment = None
+    if args.experiment is not None:
+        experiment = {"name": args.experiment, "amplitude_v": limit}
+        controller: Any = ScheduleController(experiment_schedule(sc, limit))
+    else:
+        controller = CONTROLLERS[loaded.controller].factory(loaded.config)
+    core = FirmwareCore(loaded.config, controller)
     host = Pms5005Host(core, wiring, limits)
-    link: Link = SerialLink(args.port) if args.port else UdpClientLink(args.udp)
+    if link is None:
+        link = SerialLink(args.port) if args.port else UdpClientLink(args.udp)
     log = RawLog()
     stats: dict[str, Any] = {}
     failed: BaseException | None = None
@@ -219,8 +267,10 @@ def cmd_deploy(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, old)
         link.close()
         # Whatever happened, what was recorded is written (a partial run is still evidence).
-        settings = {"link": args.port or f"udp {args.udp}", "ts": sc.ts, "controller": sc.controller,
-                    "preset": args.preset, "scenario": scenario_args(args),
+        settings = {"link": args.port or (f"udp {args.udp}" if args.udp else type(link).__name__),
+                    "ts": sc.ts, "controller": sc.controller,
+                    "preset": args.preset, "experiment": experiment,
+                    "scenario": {**scenario_args(args), **({"terrain": LEVEL.name} if experiment else {})},
                     "label": sc.label, "wiring": vars(wiring), "limits": vars(limits),
                     "link_loss_periods": LINK_LOSS_PERIODS, "stats": stats,
                     "failed": None if failed is None else (str(failed) or type(failed).__name__)}
@@ -295,7 +345,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if image.controller not in CONTROLLERS:
         raise InputError(f"{folder}/image: unknown controller {image.controller!r}")
     check_output_folder(args.out)
-    core = FirmwareCore(image.config, CONTROLLERS[image.controller].factory(image.config))
+    kw = {**settings["scenario"], "ts": settings["ts"]}
+    experiment = settings.get("experiment")
+    if experiment is not None:
+        sc = experiment_scenario(kw)
+        controller: Any = ScheduleController(experiment_schedule(sc, experiment["amplitude_v"]))
+    else:
+        sc = (preset_scenario(settings["preset"], **kw) if settings["preset"]
+              else make_scenario(settings["controller"], **kw))
+        controller = CONTROLLERS[image.controller].factory(image.config)
+    core = FirmwareCore(image.config, controller)
     wiring = Wiring(**settings["wiring"])
     host = Pms5005Host(core, wiring, Limits(**settings["limits"]))
     rx, tx = codec.StreamParser(expect_rid=codec.PC_ID), codec.StreamParser(expect_rid=codec.BOARD_ID)
@@ -316,9 +375,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
                     replayed.append(frame)
     logged_frames = [codec.encode(m) for m in logged][:len(replayed)]   # the stop's neutral last
     same = sum(a == b for a, b in zip(replayed, logged_frames))
-    kw = {**settings["scenario"], "ts": settings["ts"]}
-    sc = (preset_scenario(settings["preset"], **kw) if settings["preset"]
-          else make_scenario(settings["controller"], **kw))
     if sc.params.sha256 != image.params_sha256:
         raise InputError(f"{folder}: the robot parameters the deploy named ({sc.params.source}) are not "
                          "the ones its image was made for")

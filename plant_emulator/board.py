@@ -272,6 +272,35 @@ MOTION_MODES = {codec.MOTOR_PWM_CTRL: PWM_MODE, codec.MOTOR_PWM_CTRL_ALL: PWM_MO
                 codec.MOTOR_VELOCITY_CTRL: VELOCITY_MODE, codec.MOTOR_VELOCITY_CTRL_ALL: VELOCITY_MODE}
 
 
+class InProcessLink:
+    """The board in this process behind a host's `Link`, with no clock: what `serve` does over a
+    pty, tick for tick (a host message acts before the next loop tick, the stream goes out after
+    every SENSOR_PERIOD_S of ticks), the board advancing only when the host waits for data. For
+    tests and benches that run a whole deployment in one process, faster than any time scale."""
+
+    def __init__(self, board: Pms5005Board):
+        self.board = board
+        self.parser = codec.StreamParser(expect_rid=codec.BOARD_ID)
+        self.replies = b""
+        self.per_packet = round(SENSOR_PERIOD_S / LOOP_PERIOD_S)
+
+    def send(self, data: bytes) -> None:
+        for msg in self.parser.feed(data):
+            for reply in self.board.receive(msg):
+                self.replies += reply
+
+    def recv(self, timeout: float) -> bytes:
+        if self.replies:
+            out, self.replies = self.replies, b""
+            return out
+        for _ in range(self.per_packet):
+            self.board.tick()
+        return self.board.sensor_frames()
+
+    def close(self) -> None:
+        pass
+
+
 # -- the I/O shell ------------------------------------------------------------------------------
 def serve(board: Pms5005Board, links: list[Link], time_scale: float = 1.0,
           stop: Callable[[], bool] = lambda: False, duration: float | None = None,

@@ -17,7 +17,9 @@ from typing import Any
 
 from .jsonfile import read_json
 
-PROVENANCES = ("sourced", "derived", "assumed")
+# identified: fitted to logged runs (`x80hil identify`); such an entry also carries its
+# uncertainty and the hashes of the logs it came from (extra keys, which the loader ignores).
+PROVENANCES = ("sourced", "derived", "assumed", "identified")
 
 
 class ParamsError(ValueError):
@@ -231,9 +233,11 @@ def parse_overrides(assignments: list[str]) -> dict[str, float]:
     return out
 
 
-def load_params(path: str | Path | None = None, overrides: dict[str, float] | None = None) -> RobotParams:
-    """Load a parameter file (None: the built-in X80 set), then replace the values named in
-    `overrides`; the result is checked as a whole, like a file."""
+def params_document(path: str | Path | None = None,
+                    overrides: dict[str, float] | None = None) -> tuple[Any, str]:
+    """(document, source name) of a parameter file (None: the built-in X80 set) with `overrides`
+    applied, unchecked: `load_params` checks it; a tool that writes a derived file (x80hil
+    identify) starts from it, so every unit, note and provenance it does not change stays."""
     if path is None:
         source = "x80.json (built in)"
         doc = _builtin_document()
@@ -247,4 +251,11 @@ def load_params(path: str | Path | None = None, overrides: dict[str, float] | No
             doc[key] = {**doc[key], "value": value, "provenance": "assumed", "note": "set on the command line"}
     if overrides:
         source += " with " + ", ".join(f"{k}={v:g}" for k, v in overrides.items())
+    return doc, source
+
+
+def load_params(path: str | Path | None = None, overrides: dict[str, float] | None = None) -> RobotParams:
+    """Load a parameter file (None: the built-in X80 set), then replace the values named in
+    `overrides`; the result is checked as a whole, like a file."""
+    doc, source = params_document(path, overrides)
     return parse_params(doc, source=source)
