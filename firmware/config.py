@@ -8,6 +8,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from .supervisor import SupervisorLimits
+
 # The command modes as the motor command frame carries them (the DBC's VAL_ table of
 # MotorCmd*.Mode; tests/test_layers.py ties the two together).
 MODE_VOLTAGE = 0
@@ -44,6 +46,8 @@ class FirmwareConfig:
     # Kalman filter constants (tools/kalman_design.py); None: count-difference speed.
     kalman: dict[str, Any] | None = None
     current_limit: float = 5.6    # A, the current-mode setpoint range (the ADC's full scale)
+    # The safety supervisor's limits (firmware/supervisor.py); None: no supervisor.
+    supervisor: SupervisorLimits | None = None
 
     @property
     def counts_per_meter(self) -> float:

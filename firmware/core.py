@@ -22,6 +22,7 @@ from .config import MAX_PERIODS, MODE_VOLTAGE, Controller, FirmwareConfig
 from .encoder import EncoderOdometry, counter_delta
 from .fixedpoint import clamp, div_trunc, floor_q, to_q, wrap_counter
 from .kalman import KalmanQ16
+from .supervisor import Supervisor
 
 
 class FirmwareCore:
@@ -45,6 +46,14 @@ class FirmwareCore:
         self.current_q = [0, 0]
         self.command_q = [0, 0]
         self.restarts = 0          # estimator restarts after gaps of more than MAX_PERIODS
+        self.supervisor = None if config.supervisor is None else Supervisor(config.supervisor, self.limit_q)
+        self.fault_step = -1       # the step (count of calls) at which the supervisor latched
+        self.steps = 0
+
+    @property
+    def faults(self) -> int:
+        """The supervisor's latched fault bits (firmware/supervisor.py); 0: none."""
+        return 0 if self.supervisor is None else self.supervisor.faults
 
     def step(self, counts: tuple[int, int], adc: tuple[int, int], periods: int = 1) -> tuple[int, int]:
         """One control period: sensor readings in, the two setpoints (Q16, unit by `mode`) out.
@@ -79,7 +88,26 @@ class FirmwareCore:
                 self.current_q[m] = -magnitude if self.command_q[m] < 0 else magnitude
             # Distance along the path: the mean of both wheels, in encoder counts.
             distance = div_trunc(self.odometry[0].total + self.odometry[1].total, 2)
+        self.steps += 1
+        if self.supervisor is not None and self.supervise(adc):
+            self.command_q[0] = self.command_q[1] = 0
+            return 0, 0
         for m in (0, 1):
             u = self.controller.update(m, self.speed_q[m], self.current_q[m], distance)
             self.command_q[m] = clamp(u, -self.limit_q, self.limit_q)
         return self.command_q[0], self.command_q[1]
+
+    def supervise(self, adc: tuple[int, int]) -> int:
+        """The supervisor's checks on both motors; returns the latched fault bits (non-zero: the
+        output is zero from this step on)."""
+        assert self.supervisor is not None
+        already = self.supervisor.faults
+        faults = 0
+        for m in (0, 1):
+            kf = None if self.kalman is None else self.kalman[m]
+            faults = self.supervisor.check(m, self.speed_q[m], self.command_q[m], adc[m],
+                                           0 if kf is None else kf.innovation_p,
+                                           0 if kf is None else kf.innovation_i)
+        if faults and not already:
+            self.fault_step = self.steps - 1
+        return faults

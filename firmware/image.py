@@ -30,6 +30,7 @@ from typing import Any
 from hil.errors import InputError
 
 from .config import FirmwareConfig
+from .supervisor import SupervisorLimits
 
 IMAGE_FORMAT = "x80hil-firmware-image-1"
 CONFIG_FORMAT = "x80hil-firmware-config-1"
@@ -40,7 +41,8 @@ MANIFEST = "manifest.json"
 PARTS = ("config", "gains", "terrain_map", "kalman")
 # The scalar FirmwareConfig fields config.json carries (the tables travel in their own files).
 CONFIG_FIELDS = tuple(f.name for f in fields(FirmwareConfig)
-                      if f.name not in ("gain_table", "terrain_ends_counts", "terrain_torque", "kalman"))
+                      if f.name not in ("gain_table", "terrain_ends_counts", "terrain_torque", "kalman",
+                                        "supervisor"))
 
 
 class ImageError(InputError):
@@ -231,4 +233,25 @@ def config_from_documents(docs: Mapping[str, Any], source: str = "<image>") -> F
         tables["terrain_torque"] = tuple(float(t) for t in tm["torque_nm"])
     if "kalman" in docs:
         tables["kalman"] = _part(docs, "kalman", KALMAN_FORMAT, "x80hil Kalman constants", params_sha, source)
-    return FirmwareConfig(**{key: cfg[key] for key in CONFIG_FIELDS}, **tables)
+    return FirmwareConfig(**{key: cfg[key] for key in CONFIG_FIELDS},
+                          supervisor=_supervisor_limits(cfg.get("supervisor"), source), **tables)
+
+
+def _supervisor_limits(doc: object, source: str) -> SupervisorLimits | None:
+    """config.json's "supervisor" (absent or null: none), every limit a finite number >= 0."""
+    if doc is None:
+        return None
+    names = [f.name for f in fields(SupervisorLimits)]
+    if not isinstance(doc, dict) or sorted(doc) != sorted(names):
+        raise ImageError(f"{source}/config.json: supervisor must be an object with exactly "
+                         f"{', '.join(names)}")
+    for key, v in doc.items():
+        whole = key in _SUPERVISOR_INT_FIELDS
+        kind = int if whole else (int, float)
+        if isinstance(v, bool) or not isinstance(v, kind) or not math.isfinite(v) or v < 0 or v > 1e6:
+            raise ImageError(f"{source}/config.json: supervisor.{key} = {v!r} is not a "
+                             f"{'whole' if whole else 'finite'} number in [0, 1e6]")
+    return SupervisorLimits(**doc)
+
+
+_SUPERVISOR_INT_FIELDS = ("overcurrent_adc", "overcurrent_periods", "stall_periods")

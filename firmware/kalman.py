@@ -132,6 +132,8 @@ class KalmanQ16:
         self.u2 = 0           # Q16 V, the voltage of the period before the last
         self.current = 0      # Q16 A, last current estimate
         self.negative = False  # the sign chosen for the last ADC reading
+        self.innovation_p = 0  # Q16 counts, the last counter innovation (for the supervisor)
+        self.innovation_i = 0  # Q16 A, the last current innovation (0 while the ADC clips)
 
     def update(self, raw_count: int, adc: int, u_prev_q: int) -> tuple[int, int]:
         hi, lo = INT32_MAX, INT32_MIN
@@ -166,6 +168,8 @@ class KalmanQ16:
         e_p = (delta << 16) + 32768 - pp - dp
         if e_p > hi: e_p = hi
         elif e_p < lo: e_p = lo
+        self.innovation_p = e_p
+        self.innovation_i = 0
         if adc >= self.full_scale:
             # Clipped ADC: the encoder alone, with its own steady-state gain.
             k0, k1, k2, k3, k4 = self.gain_enc
@@ -189,6 +193,7 @@ class KalmanQ16:
             e_i = (-z if neg else z) - i_pred
             if e_i > hi: e_i = hi
             elif e_i < lo: e_i = lo
+            self.innovation_i = e_i
             k0p, k0i, k1p, k1i, k2p, k2i, k3p, k3i, k4p, k4i = self.gain
             p = pp + dp + ((k0p * e_p + k0i * e_i + 8388608) >> 24)
             w += (k1p * e_p + k1i * e_i + 8388608) >> 24

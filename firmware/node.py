@@ -15,7 +15,9 @@ Clocks:
             deadline miss. Period jitter is measured between releases.
 Stale feedback (no fresh feedback for 100 ms in real time, 1 s of wall time in lockstep): the
 shell stops driving, sends zero setpoints and its status says FAULT with ErrStaleFeedback, latched
-until the run ends.
+until the run ends. A fault of the core's safety supervisor (firmware/supervisor.py) latches too:
+the status says FAULT with the supervisor's Err* bits, and the loop goes on answering each
+feedback with the zero setpoints the core now returns (the motors are held at 0 V).
 """
 from __future__ import annotations
 
@@ -34,6 +36,7 @@ from .config import ControllerFactory
 from .controllers import FIRMWARE_CONTROLLERS
 from .core import FirmwareCore
 from .image import Image, load_image
+from .supervisor import FAULT_SIGNALS
 
 HEARTBEAT_S = 0.1
 STALE_REALTIME_S = 0.1
@@ -65,7 +68,8 @@ class FirmwareShell(BusShell):
         self.last_feedback_time = 0.0
         self.counters = [0, 0]
         self.last_step_us = 0
-        self.stats: dict[str, Any] = {"deadline_misses": 0, "stale_faults": 0, "bad_feedback": 0, "bad_frames": 0,
+        self.stats: dict[str, Any] = {"deadline_misses": 0, "stale_faults": 0, "supervisor_fault": None,
+                      "bad_feedback": 0, "bad_frames": 0,
                       "missed_feedback": 0, "steps": 0, "step_time_ns": [], "step_index": [],
                       "release_lateness_ns": [], "period_ns": []}
         self._next_zero = 0.0
@@ -73,7 +77,7 @@ class FirmwareShell(BusShell):
 
     # -- frames out ---------------------------------------------------------------------------
     def status_signals(self) -> dict[str, int]:
-        return {"DeadlineMisses": min(self.stats["deadline_misses"], 65535),
+        return {"DeadlineMisses": min(self.stats["deadline_misses"], 4095),
                 "StepTimeUs": min(self.last_step_us, 65535),
                 "StepIndex": max(self.last_used, 0) & 0xFFFF}
 
@@ -125,6 +129,12 @@ class FirmwareShell(BusShell):
         cmd = self.core.step(self.enc[1], self.cur[1], periods=periods)
         dt = time.perf_counter_ns() - t0
         self.send_commands(cmd, k)
+        if self.core.faults and self.stats["supervisor_fault"] is None:
+            errors = [name for bit, name in FAULT_SIGNALS if self.core.faults & bit]
+            self.stats["supervisor_fault"] = {"step_index": k, "errors": errors}
+            for name in errors:
+                self.err[name] = 1
+            self.set_state(wire.FW_FAULT)
         self.stats["missed_feedback"] += periods - 1
         self.last_used = k
         self.last_feedback_time = time.monotonic()
@@ -133,9 +143,14 @@ class FirmwareShell(BusShell):
         self.stats["step_time_ns"].append(dt)
         self.stats["step_index"].append(k)
 
+    @property
+    def stale(self) -> bool:
+        """The latched stale-feedback fault: nothing to answer, the shell sends zeros itself."""
+        return bool(self.err["ErrStaleFeedback"])
+
     def check_stale(self) -> bool:
-        if self.state != wire.FW_RUNNING:
-            return self.state == wire.FW_FAULT
+        if self.stale:
+            return True
         if time.monotonic() - self.last_feedback_time > self.stale_s:
             self.stats["stale_faults"] += 1
             self.err["ErrStaleFeedback"] = 1
@@ -156,7 +171,7 @@ class FirmwareShell(BusShell):
     def lockstep(self) -> None:
         while not self._stop and self.state in self.active_states:
             self.poll(0.02)
-            if self.state == wire.FW_FAULT:
+            if self.stale:
                 if time.monotonic() >= self._next_zero:
                     self.stop_driving()
                     self._next_zero = time.monotonic() + self.ts
@@ -186,7 +201,7 @@ class FirmwareShell(BusShell):
                 self.stats["period_ns"].append(int((woke - last_release) * 1e9))
             last_release = woke
             self.drain()     # what arrived up to the release
-            if self.state == wire.FW_FAULT or self.check_stale():
+            if self.check_stale():
                 self.stop_driving()
             else:
                 k = self.ready()

@@ -18,7 +18,7 @@ from plant_emulator import node as plant_node
 from .bus import wire
 from .bus.config import BusConfig, add_bus_args, config_from_args
 from .bus.node import raise_interrupt
-from .cmd_offline import add_figures_arg, add_voltage_arg, run_files, run_scenario, summary_line
+from .cmd_offline import add_figures_arg, add_voltage_arg, faulted, run_files, run_scenario, summary_line
 from .errors import InputError
 from .figures import plot_overlay
 from .files import Writer, check_output_folder, write_outputs
@@ -127,7 +127,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGTERM, old)
     print(f"{summary_line(res.record)} | {hil_line(res)} -> {args.out}")
-    return 0
+    return 1 if faulted(res.record) else 0
 
 
 def offline_metrics(sc: Scenario) -> dict[str, Any]:
@@ -200,4 +200,4 @@ def cmd_demo(args: argparse.Namespace) -> int:
             pool.join()
     print(md)
     say(f"{len(scenarios)} HIL runs in {time.monotonic() - t0:.1f} s -> {args.out}")
-    return 0
+    return 1 if faulted(*(r.record for r in results.values())) else 0

@@ -15,7 +15,7 @@ from .offline import run_offline
 from .options import add_run_choice, add_scenario_args, scenario_from_args
 from .presets import PRESETS, TABLE_ROWS
 from .progress import bar, say, step_callback
-from .record import RunRecord, write_json, write_text
+from .record import RunRecord, fault_text, write_json, write_text
 from .scenario import Scenario
 from .table import markdown, table_rows
 
@@ -78,8 +78,18 @@ def summary_line(rec: RunRecord) -> str:
     m = rec.metrics()
     crossed = (f"crossed at {m['crossing_time_s']:.2f} s" if m["crossed"]
                else f"not crossed ({m['distance_m']:.2f} m)")
-    return (f"{rec.meta['label']}: {crossed}, {m['energy_j']:.1f} J "
+    line = (f"{rec.meta['label']}: {crossed}, {m['energy_j']:.1f} J "
             f"(drawn {m['energy_drawn_j']:.1f} J), peak {m['peak_power_w']:.1f} W")
+    for f in rec.meta.get("faults", []):
+        at = f.get("step_index", f["period"])
+        line += (f" | FAULTED: {f['process']} {fault_text(f['errors'])} at period {at} "
+                 f"({at * rec.meta['ts']:.2f} s)")
+    return line
+
+
+def faulted(*records: RunRecord) -> bool:
+    """A run whose firmware faulted: the command exits 1 once its outputs are written."""
+    return any(rec.meta.get("faults") for rec in records)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -89,7 +99,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         rec = run_offline(sc, progress=step_callback(b))
     write_outputs(args.out, run_files(rec, args.figures))
     print(f"{summary_line(rec)} -> {args.out}")
-    return 0
+    return 1 if faulted(rec) else 0
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
@@ -111,4 +121,4 @@ def cmd_compare(args: argparse.Namespace) -> int:
         files.update({f"{label}/{name}": w for name, w in run_files(rec, args.figures).items()})
     write_outputs(Path(args.out), files)
     print(md)
-    return 0
+    return 1 if faulted(*records.values()) else 0

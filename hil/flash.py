@@ -5,6 +5,7 @@ The offline runner loads the image from the same bytes (`image_files`) that a HI
 for the firmware process, so both run exactly these artefacts."""
 from __future__ import annotations
 
+import math
 from functools import lru_cache, partial
 from pathlib import Path
 from typing import Any
@@ -42,13 +43,32 @@ def firmware_documents(sc: Scenario) -> dict[str, dict[str, Any]]:
         "open_loop_voltage": sc.open_loop_voltage,
         **dict(zip(("pid_kp", "pid_ki", "pid_kd"), sc.pid_gains)),
         "current_limit": p.current_adc_full_scale / p.current_adc_counts_per_amp,
-        "dmc_preview_speed": options.get("preview_speed")}}
+        "dmc_preview_speed": options.get("preview_speed"),
+        "supervisor": supervisor_limits(sc)}}
     if sc.predictive:
         docs["gains"] = check_table(make_table(p, settings_from_options(sc.controller, sc.ts, options)), p)
         docs["terrain_map"] = terrain_map(p, sc.terrain)
     if sc.estimator == "kalman":
         docs["kalman"] = kalman_constants(p, sc.ts, sc.command_delay)
     return docs
+
+
+def supervisor_limits(sc: Scenario) -> dict[str, Any]:
+    """The safety supervisor's limits (firmware/supervisor.py) for a scenario's robot: margins
+    over what the robot does in any fault-free run of the presets, far inside what the faults
+    of `x80hil faults` produce (README, Reliability)."""
+    p = sc.params
+    no_load_wheel = p.battery_voltage / p.motor_constant / p.gear_ratio    # rad/s at full battery
+    return {
+        "overcurrent_adc": math.floor(0.95 * p.current_adc_full_scale), "overcurrent_periods": 3,
+        # A quarter of the command range that does not turn the wheel by 0.2 rad/s (1.7 cm/s at
+        # the X80's wheel) in half a second.
+        "stall_fraction": 0.25,
+        "stall_speed": 0.2, "stall_periods": max(1, round(0.5 / sc.ts)),
+        "runaway_speed": 1.5 * no_load_wheel,
+        # The filter's innovations, averaged over 64 periods: at most 0.33 counts and 0.012 A in
+        # the presets' runs (x80hil faults' ADC noise x10: 1.1 counts, 0.08 A).
+        "innovation_counts": 4.0, "innovation_amps": 0.04}
 
 
 def scenario_image(sc: Scenario) -> dict[str, bytes]:

@@ -18,6 +18,7 @@ from firmware.config import Controller
 from firmware.core import FirmwareCore
 from firmware.fixedpoint import from_q
 from firmware.image import load_image_files
+from firmware.supervisor import FAULT_SIGNALS
 from plant_emulator.driver import make_driver
 from plant_emulator.model import Plant
 from plant_emulator.observe import Sample, sample
@@ -90,5 +91,8 @@ def run_offline(sc: Scenario, progress: Progress | None = None,
         if progress is not None:
             progress(k + 1, sc.n_steps)
     rec.meta["final_s_m"] = plant.distance
+    rec.meta["faults"] = ([] if not fw.faults else
+                          [{"process": "firmware", "period": fw.fault_step, "step_index": fw.fault_step,
+                            "errors": [name for bit, name in FAULT_SIGNALS if fw.faults & bit]}])
     rec.derive(sc.params.motor_constant)
     return rec

@@ -25,6 +25,16 @@ UNITS = {"t": "s", "s": "m", "v": "m/s", "alpha_deg": "deg", "xi": "1", "v_a": "
          "i_a": "A", "omega": "rad/s", "p_in": "W", "p_out": "W", "e_a": "V", "t_em": "N*m"}
 
 
+# The firmware's error bits (hil/bus/x80hil.dbc FirmwareStatus) as a run's `faults` say them.
+FAULT_TEXT = {"ErrStaleFeedback": "stale feedback", "ErrBadFeedback": "bad feedback",
+              "ErrDeadlineMiss": "deadline miss", "ErrOverCurrent": "over-current", "ErrStall": "stall",
+              "ErrRunaway": "runaway", "ErrEstimator": "estimator divergence"}
+
+
+def fault_text(errors: list[str]) -> str:
+    return ", ".join(FAULT_TEXT.get(e, e) for e in errors) or "no reason given"
+
+
 class RunRecord:
     """Preallocated arrays for n steps; `meta` carries what the run was."""
 

@@ -34,7 +34,7 @@ from .controllers import CONTROLLERS
 from .errors import InputError, RunFailed
 from .flash import IMAGE_DIR, PLANT_SETUP, write_bundle
 from .logdecode import decode_log, firmware_summary, plant_summary
-from .record import RunRecord
+from .record import FAULT_TEXT, RunRecord, fault_text
 from .scenario import Scenario
 
 STARTUP_TIMEOUT_S = 60.0      # process start-up: imports on a loaded machine
@@ -248,6 +248,7 @@ def _run_in(work: Path, sc: Scenario, opts: HilOptions, reaper: Reaper) -> HilRe
     bus = notifier = None
     recorder: Recorder | None = None
     children: list[Child] = []
+    faults: list[dict[str, Any]] = []
     t_run = t_done = 0.0
     try:
         bus_cfg = opts.bus
@@ -290,9 +291,9 @@ def _run_in(work: Path, sc: Scenario, opts: HilOptions, reaper: Reaper) -> HilRe
         send("HilControl", Command=wire.CMD_START, Clock=wire.CLOCKS[clock], Counter=0)
         n = sc.n_steps
         if clock == "lockstep":
-            _clock_lockstep(reader, send, children, n, opts.progress, server, cancel)
+            _clock_lockstep(reader, send, children, n, opts.progress, server, cancel, faults=faults)
         else:
-            _wait_realtime(reader, children, n, sc.ts, opts.progress, server, cancel)
+            _wait_realtime(reader, children, n, sc.ts, opts.progress, server, cancel, faults=faults)
         t_done = time.monotonic()
         send("HilControl", Command=wire.CMD_STOP, Clock=wire.CLOCKS[clock], Counter=1)
         codes: dict[str, int | None] = {}
@@ -333,7 +334,12 @@ def _run_in(work: Path, sc: Scenario, opts: HilOptions, reaper: Reaper) -> HilRe
                                       "missed_feedback": fw_stats.get("missed_feedback"),
                                       "rejected_commands": (plant_stats.get("bad_commands", 0)
                                                             + plant_stats.get("stale_commands", 0)),
-                                      "rejected_feedback": fw_stats.get("bad_feedback")}})
+                                      "rejected_feedback": fw_stats.get("bad_feedback")},
+                     "faults": faults})
+    sup = fw_stats.get("supervisor_fault")
+    for f in faults:
+        if sup is not None:
+            f["step_index"] = sup["step_index"]    # the period the supervisor latched at
     wall = t_done - t_run
     hil = {
         "clock": clock,
@@ -381,8 +387,8 @@ def _truth_index(msg: can.Message | None, truth_id: int) -> dict[str, Any] | Non
         return None
 
 
-def _firmware_fault(msg: can.Message | None, status_id: int) -> str | None:
-    """Why, when `msg` is a FirmwareStatus frame saying FAULT; else None."""
+def _firmware_fault(msg: can.Message | None, status_id: int) -> list[str] | None:
+    """The error bits (FAULT_TEXT's keys) of a FirmwareStatus frame saying FAULT; else None."""
     if msg is None or msg.arbitration_id != status_id:
         return None
     try:
@@ -391,18 +397,19 @@ def _firmware_fault(msg: can.Message | None, status_id: int) -> str | None:
         return None
     if sig["State"] != wire.FW_FAULT:
         return None
-    why = [text for key, text in (("ErrStaleFeedback", "stale feedback"),
-                                  ("ErrBadFeedback", "bad feedback"),
-                                  ("ErrDeadlineMiss", "deadline miss")) if sig.get(key)]
-    return ", ".join(why) or "no reason given"
+    return [key for key in FAULT_TEXT if sig.get(key)]
 
 
 def _clock_lockstep(reader: Any, send: Callable[..., None], children: list[Child], n: int,
                     progress: Callable[[int, int], None] | None, server: BusServer | None,
-                    cancel: threading.Event | None = None, step_timeout: float | None = None) -> None:
+                    cancel: threading.Event | None = None, step_timeout: float | None = None,
+                    faults: list[dict[str, Any]] | None = None) -> None:
     """Send Step(k) once both commands answering feedback k are in; return on the plant's final
-    truth frame. Fails when the firmware faults (a faulted firmware never answers again) or
-    nothing progresses for `step_timeout` seconds, whatever frames keep coming."""
+    truth frame. A firmware fault is appended to `faults`; the run goes on while the faulted
+    firmware still answers (its supervisor holds the motors at 0 V) and fails when it cannot
+    (stale feedback) or nothing progresses for `step_timeout` seconds, whatever frames keep
+    coming."""
+    faults = [] if faults is None else faults
     step_timeout = STEP_TIMEOUT_S if step_timeout is None else step_timeout
     cmd_ids = {wire.frame_id(nm): i for i, nm in enumerate(wire.MOTOR_CMD)}
     truth_id, status_id = wire.frame_id("TruthIndex"), wire.frame_id("FirmwareStatus")
@@ -430,9 +437,12 @@ def _clock_lockstep(reader: Any, send: Callable[..., None], children: list[Child
         truth = _truth_index(msg, truth_id)
         if truth is not None and truth["Final"]:
             return
-        fault = _firmware_fault(msg, status_id)
-        if fault is not None:
-            raise HilError(f"the firmware faulted ({fault}) at step {k} of {n}")
+        errors = _firmware_fault(msg, status_id)
+        if errors is not None and not faults:
+            faults.append({"process": "firmware", "errors": errors, "period": k})
+            if "ErrStaleFeedback" in errors or not errors:
+                # Nothing answers the plant's feedback any more: the run cannot go on.
+                raise HilError(f"the firmware faulted ({fault_text(errors)}) at step {k} of {n}")
         if now - last > step_timeout:
             what = (f"no motor commands for step {k}" if k < n
                     else "no final truth frame from the plant after the last step")
@@ -441,10 +451,12 @@ def _clock_lockstep(reader: Any, send: Callable[..., None], children: list[Child
 
 def _wait_realtime(reader: Any, children: list[Child], n: int, ts: float,
                    progress: Callable[[int, int], None] | None, server: BusServer | None,
-                   cancel: threading.Event | None = None, slack: float | None = None) -> None:
+                   cancel: threading.Event | None = None, slack: float | None = None,
+                   faults: list[dict[str, Any]] | None = None) -> None:
     """Wait for the plant's final truth frame, at most the run's duration plus `slack` seconds.
-    A firmware that faults (its latched stale-feedback fault, say) fails the run: what follows
-    would be a robot coasting on zero commands, not a result."""
+    A firmware fault (its latched stale-feedback fault, or its supervisor's) is appended to
+    `faults`: the run goes on with the motors at 0 V or coasting, and its record says it faulted."""
+    faults = [] if faults is None else faults
     slack = REALTIME_SLACK_S if slack is None else slack
     truth_id, status_id = wire.frame_id("TruthIndex"), wire.frame_id("FirmwareStatus")
     deadline = time.monotonic() + n * ts + slack
@@ -459,8 +471,8 @@ def _wait_realtime(reader: Any, children: list[Child], n: int, ts: float,
             k = truth["StepIndex"] + 1
             if progress is not None and k % every == 0:
                 progress(k, n)
-        fault = _firmware_fault(msg, status_id)
-        if fault is not None:
-            raise HilError(f"the firmware faulted ({fault}) at period {k} of {n} of the real-time run")
+        errors = _firmware_fault(msg, status_id)
+        if errors is not None and not faults:
+            faults.append({"process": "firmware", "errors": errors, "period": k})
         if time.monotonic() > deadline:
             raise HilError(f"the real-time run did not finish within {n * ts + slack:g} s")

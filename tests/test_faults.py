@@ -15,6 +15,7 @@ import can
 import pytest
 
 from hil.bus import wire
+from hil.cmd_offline import faulted, summary_line
 from hil.offline import run_offline
 from hil.runner import HilError, HilOptions, run_hil
 from hil.scenario import make_scenario
@@ -72,9 +73,10 @@ def _resume(pid: int) -> None:
 
 @pytest.mark.timeout(120)
 @pytest.mark.wallclock
-def test_a_real_time_run_whose_firmware_faulted_fails(tmp_path):
-    """The plant stopped for 300 ms: the firmware latches its stale-feedback fault, and the run
-    fails (exit 1 from the CLI) instead of ending as a result of a coasting robot."""
+def test_a_real_time_run_whose_firmware_faulted_says_so(tmp_path):
+    """The plant stopped for 300 ms: the firmware latches its stale-feedback fault, holds the
+    motors at 0 V, and the run's record and summary line say it faulted (the CLI exits 1 on
+    that, test_supervisor.py) instead of ending as the result of a coasting robot."""
     seen = {}
 
     def started(children):
@@ -86,10 +88,12 @@ def test_a_real_time_run_whose_firmware_faulted_fails(tmp_path):
             seen["stopped"] = True
             threading.Timer(0.3, _resume, (seen["plant"].pid,)).start()
 
-    expected = r"the firmware faulted \(stale feedback\) at period \d+ of 700 of the real-time"
-    with pytest.raises(HilError, match=expected):
-        run_hil(make_scenario("pid"), HilOptions(clock="realtime", on_started=started, progress=progress),
-                workdir=tmp_path)
+    res = run_hil(make_scenario("pid"), HilOptions(clock="realtime", on_started=started, progress=progress),
+                  workdir=tmp_path)
+    (fault,) = res.record.meta["faults"]
+    assert fault["process"] == "firmware" and "ErrStaleFeedback" in fault["errors"] and fault["period"] >= 100
+    assert faulted(res.record) and "FAULTED: firmware stale feedback" in summary_line(res.record)
+    assert not res.record.metrics()["crossed"]
 
 
 def _sim(out, *extra):

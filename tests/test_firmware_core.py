@@ -5,6 +5,7 @@ from firmware.config import MAX_PERIODS
 from firmware.controllers import make_controller
 from firmware.core import FirmwareCore
 from firmware.fixedpoint import div_trunc, from_q, rem_trunc, wrap_counter
+from firmware.supervisor import FAULT_ESTIMATOR
 from hil.flash import firmware_config
 from hil.offline import run_offline
 from hil.scenario import make_scenario
@@ -12,9 +13,10 @@ from hil.scenario import make_scenario
 
 def run_with_losses(estimator, lose_every=None, tell_core=True, duration=6.0):
     """PID closed loop; every `lose_every`-th period the feedback is lost: the firmware does not
-    step and its last command stays applied. Returns (energy, worst speed-estimate error)."""
+    step and its last command stays applied. Returns (energy, worst speed-estimate error, the
+    supervisor's fault bits)."""
     sc = make_scenario("pid", estimator=estimator, duration=duration)
-    state = {"cmd": (0, 0), "missed": 0, "worst": 0.0}
+    state = {"cmd": (0, 0), "missed": 0, "worst": 0.0, "faults": 0}
 
     def step(k, core, plant, counts, adc):
         if lose_every and k % lose_every == lose_every - 1:
@@ -22,23 +24,28 @@ def run_with_losses(estimator, lose_every=None, tell_core=True, duration=6.0):
         else:
             state["cmd"] = core.step(counts, adc, periods=state["missed"] + 1 if tell_core else 1)
             state["missed"] = 0
-            if k > 50:
+            state["faults"] = core.faults
+            if k > 50 and not core.faults:
                 err = abs(from_q(core.speed_q[0]) - plant.speed / sc.params.wheel_radius)
                 state["worst"] = max(state["worst"], err)
         return state["cmd"]
     rec = run_offline(sc, step=step)
-    return rec.metrics()["energy_j"], state["worst"]
+    return rec.metrics()["energy_j"], state["worst"], state["faults"]
 
 
 @pytest.mark.parametrize("estimator", ["kalman", "difference"])
 def test_lost_feedback_does_not_double_the_speed_estimate(estimator):
-    base, _ = run_with_losses(estimator)
-    lossy, worst = run_with_losses(estimator, lose_every=10)
-    naive, naive_worst = run_with_losses(estimator, lose_every=10, tell_core=False)
-    assert lossy == pytest.approx(base, rel=0.10)
+    base, _, _ = run_with_losses(estimator)
+    lossy, worst, faults = run_with_losses(estimator, lose_every=10)
+    naive, naive_worst, naive_faults = run_with_losses(estimator, lose_every=10, tell_core=False)
+    assert lossy == pytest.approx(base, rel=0.10) and faults == 0
     assert worst < 1.5          # wheel rad/s, against a true speed of ~4 rad/s
-    # the check could fail: without the period count the estimate jumps by a whole speed
-    assert naive_worst > 3.0 and abs(naive - base) > abs(lossy - base)
+    # the check could fail: without the period count the estimate jumps by a whole speed, or
+    # (the Kalman filter) its innovations grow until the supervisor stops the motors
+    if estimator == "kalman":
+        assert naive_faults == FAULT_ESTIMATOR
+    else:
+        assert naive_worst > 3.0 and abs(naive - base) > abs(lossy - base)
 
 
 def test_periods_must_be_positive():

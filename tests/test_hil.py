@@ -273,7 +273,7 @@ def test_runner_loops_end_while_frames_keep_coming(case, tmp_path):
         "stuck-commands": wire.encode("MotorCmdLeft", Setpoint=0.0, Mode=0, Counter=3, StepIndex=3),
         "faulted": wire.encode("FirmwareStatus", State=wire.FW_FAULT, Counter=1, DeadlineMisses=0,
                                StepTimeUs=0, StepIndex=3, ErrStaleFeedback=1, ErrDeadlineMiss=0,
-                               ErrBadFeedback=0),
+                               ErrBadFeedback=0, ErrOverCurrent=0, ErrStall=0, ErrRunaway=0, ErrEstimator=0),
         "realtime": wire.encode("TruthIndex", StepIndex=0, Coasting=0, Final=0, LateCommand=0,
                                 Counter=0, TMech=0.0),
         "dead-process": wire.encode("PlantStatus", State=wire.PLANT_RUNNING, Counter=0, StepIndex=0,
@@ -461,7 +461,10 @@ def test_watchdog_realtime_and_status_says_so(bus_client, bus_process, tmp_path)
 @pytest.mark.wallclock
 @pytest.mark.timeout(60)
 def test_firmware_stops_driving_on_stale_feedback(bus_client, bus_process, tmp_path):
-    bus_process("firmware", "--image", str(_flash(tmp_path, "pid") / "image"), "--clock", "lockstep",
+    # The count difference: the Kalman filter's supervisor would (rightly) fault on this made-up
+    # feedback (12 V and 10 ADC counts), before the feedback goes stale.
+    bus_process("firmware", "--image", str(_flash(tmp_path, "pid", estimator="difference") / "image"),
+                "--clock", "lockstep",
                 "--stale", "0.3")
     tap = Tap(bus_client)
     tap.wait(lambda n, s: n == "FirmwareStatus" and s["State"] == wire.FW_IDLE, 30)

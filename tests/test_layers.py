@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 
 from firmware.config import MODE_CURRENT, MODE_VOLTAGE
+from firmware.supervisor import FAULT_SIGNALS
 from hil.bus import wire
 from hil.flash import scenario_image
 from hil.runner import HilOptions, run_hil
@@ -181,7 +182,8 @@ def test_mode_constants_are_the_dbc_value_table():
     assert (driver.VOLTAGE_MODE, driver.CURRENT_MODE) == (wire.MODES["VOLTAGE"], wire.MODES["CURRENT"])
     # The shells' states and error bits are read from the DBC, not retyped.
     assert (wire.FW_IDLE, wire.FW_RUNNING, wire.FW_FAULT, wire.FW_DONE) == (0, 1, 2, 3)
-    assert wire.error_signals("FirmwareStatus") == ("ErrStaleFeedback", "ErrDeadlineMiss", "ErrBadFeedback")
+    assert wire.error_signals("FirmwareStatus") == ("ErrStaleFeedback", "ErrDeadlineMiss", "ErrBadFeedback",
+                                                    *(name for _, name in FAULT_SIGNALS))
     assert wire.error_signals("PlantStatus") == ("ErrWatchdog", "ErrBadCommand", "ErrOverrun", "ErrLateCommand")
 
 
