@@ -50,10 +50,11 @@ def sequence_stats(values: list[int], modulus: int) -> dict[str, int]:
 
 
 def read_log(path: Path) -> tuple[dict[str, int], dict[str, list[int]], list[dict[str, Any]],
-                                  dict[str, int], list[float]]:
+                                  dict[str, int], list[float], dict[str, int]]:
     """(frames per message, sequence numbers per message, truth groups, bad frames, Step frame
-    timestamps) of a log."""
+    timestamps, every frame per id as wire.id_key names it) of a log."""
     frames: Counter[str] = Counter()
+    by_id: Counter[str] = Counter()
     seqs: dict[str, list[int]] = {k: [] for k in SEQUENCE}
     step_times: list[float] = []
     groups: list[dict[str, Any]] = []
@@ -62,6 +63,7 @@ def read_log(path: Path) -> tuple[dict[str, int], dict[str, list[int]], list[dic
     truth_fields = wire.TRUTH_VALUES
     with can.LogReader(str(path)) as reader:
         for msg in reader:
+            by_id[wire.id_key(msg.arbitration_id)] += 1
             try:
                 name, sig = wire.decode(msg)
             except wire.WireError as exc:
@@ -79,7 +81,7 @@ def read_log(path: Path) -> tuple[dict[str, int], dict[str, list[int]], list[dic
             if name in truth_fields and current is not None:
                 for signal_name, key in truth_fields[name]:
                     current[key] = sig[signal_name]
-    return dict(frames), seqs, groups, dict(bad), step_times
+    return dict(frames), seqs, groups, dict(bad), step_times, dict(by_id)
 
 
 def record_from_truth(sc: Scenario, groups: list[dict[str, Any]]) -> tuple[RunRecord, dict[str, Any]]:
@@ -121,7 +123,7 @@ def record_from_truth(sc: Scenario, groups: list[dict[str, Any]]) -> tuple[RunRe
 
 
 def decode_log(path: Path, sc: Scenario, fw_stats: dict[str, Any]) -> tuple[RunRecord, dict[str, Any]]:
-    frames, seqs, groups, bad, step_times = read_log(path)
+    frames, seqs, groups, bad, step_times, by_id = read_log(path)
     rec, info = record_from_truth(sc, groups)
     idx, times = fw_stats.get("step_index", []), fw_stats.get("step_time_ns", [])
     for k, ns in zip(idx, times):
@@ -129,6 +131,7 @@ def decode_log(path: Path, sc: Scenario, fw_stats: dict[str, Any]) -> tuple[RunR
             rec.step_time_ns[k] = ns
     sequence = {name: sequence_stats(v, SEQUENCE[name][1]) for name, v in seqs.items() if v}
     return rec, {"frames": frames, "frames_total": sum(frames.values()), "bad_frames": bad,
+                 "frames_by_id": by_id,
                  "sequence": sequence,
                  "lost_total": sum(s["lost"] for s in sequence.values()),
                  # lockstep: wall time per period, from the log's Step frame timestamps

@@ -319,8 +319,7 @@ def _run_in(work: Path, sc: Scenario, opts: HilOptions, reaper: Reaper) -> HilRe
         if own_server is not None:
             _guarded(own_server.stop)
             reaper.forget(own_server.proc)
-    counted = {(wire.name_of_id(i) or f"0x{i:03x}"): c
-               for i, c in sorted(recorder.counts.items())}
+    counted = {wire.id_key(i): c for i, c in sorted(recorder.counts.items())}
     stats = {c.name: c.stats() for c in children}
     rec, logdoc = decode_log(log_path, sc, stats.get("firmware", {}))
     plant_stats, fw_stats = stats.get("plant_emulator", {}), stats.get("firmware", {})
@@ -350,7 +349,8 @@ def _run_in(work: Path, sc: Scenario, opts: HilOptions, reaper: Reaper) -> HilRe
         "speed_vs_realtime": n * sc.ts / wall if wall > 0 else None,
         **logdoc,
         "frames_counted_by_runner": counted,
-        "log_has_every_counted_frame": logdoc["frames"] == counted,
+        # Every frame, foreign and undecodable ones included (the log holds what the bus carried).
+        "log_has_every_counted_frame": logdoc.pop("frames_by_id") == counted,
         "firmware": firmware_summary(stats.get("firmware", {}), sc.ts),
         "plant": plant_summary(stats.get("plant_emulator", {}), sc.ts),
         "image_sha256": stats.get("firmware", {}).get("image_sha256"),
@@ -373,7 +373,19 @@ def _next_frame(reader: can.BufferedReader, children: list[Child], server: BusSe
     _check_alive(children, where)
     if server is not None and not server.alive():
         raise HilError("the bus server exited")
-    return reader.get_message(0.05)
+    msg = reader.get_message(0.05)
+    if msg is not None and msg.arbitration_id == _CONTROL_ID:
+        # The runner's own frames are not echoed back: this one came from another sender.
+        try:
+            command = wire.decode(msg)[1]["Command"]
+        except wire.WireError:
+            command = None
+        if command == wire.CMD_STOP:
+            raise HilError(f"a HilControl STOP frame from another sender on the bus stopped the run {where}")
+    return msg
+
+
+_CONTROL_ID = wire.frame_id("HilControl")
 
 
 def _truth_index(msg: can.Message | None, truth_id: int) -> dict[str, Any] | None:

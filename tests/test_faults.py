@@ -208,6 +208,7 @@ def test_a_flood_of_rejected_frames_is_reported_with_the_result(bus_server, tmp_
                 flood.send(can.Message(arbitration_id=wire.frame_id("MotorCmdLeft"), data=b"\x01\x02\x03",
                                        is_extended_id=False))
                 sent += 1
+            flood.send(can.Message(arbitration_id=0x7FF, data=b"\x00", is_extended_id=False))
     try:
         res = run_hil(make_scenario("pid", duration=2.0), HilOptions(clock="realtime", bus=bus_server.config,
                                                                      progress=progress), workdir=tmp_path)
@@ -218,3 +219,22 @@ def test_a_flood_of_rejected_frames_is_reported_with_the_result(bus_server, tmp_
     assert disturbances["rejected_commands"] == 2000
     assert "DISTURBED" in hil_line(res) and "rejected commands 2000" in hil_line(res)
     assert json.loads(json.dumps(res.record.run_json()))["disturbances"]["rejected_commands"] == 2000
+    # finding 8: the log holds every frame the runner counted, the foreign ones included
+    assert res.hil["frames_counted_by_runner"]["0x7ff"] == 1 and res.hil["log_has_every_counted_frame"]
+
+
+@pytest.mark.timeout(60)
+def test_a_foreign_stop_frame_is_reported_as_such(bus_server, tmp_path):
+    """Finding 8: a STOP from a third client ends the processes with exit 0; the run says who
+    stopped it, not that the plant exited."""
+    peer = bus_server.config.open()
+
+    def progress(k, n):
+        if k >= 20:
+            peer.send(wire.encode("HilControl", Command=wire.CMD_STOP, Clock=wire.CLOCK_LOCKSTEP, Counter=7))
+    try:
+        with pytest.raises(HilError, match="a HilControl STOP frame from another sender on the bus"):
+            run_hil(make_scenario("pid", duration=2.0), HilOptions(bus=bus_server.config, progress=progress),
+                    workdir=tmp_path)
+    finally:
+        peer.shutdown()

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import random
 import shutil
+import struct
 import subprocess
 import sys
 
@@ -90,6 +91,22 @@ def test_decoding_checks_length_id_and_range():
     cmd[0:4] = (80 * 65536).to_bytes(4, "little", signed=True)   # 80 V: outside the DBC range
     with pytest.raises(wire.WireError, match="Setpoint"):
         wire.decode(can.Message(arbitration_id=wire.frame_id("MotorCmdLeft"), is_extended_id=False, data=cmd))
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("-nan"), float("inf"), float("-inf")])
+@pytest.mark.parametrize("name", list(wire.TRUTH_VALUES))
+def test_a_non_finite_float_on_the_wire_is_refused(name, value):
+    """Every float signal (the truth frames): a NaN passes cantools' range checks, so decode
+    refuses it itself."""
+    m = wire.message(name)
+    floats = [s for s in m.signals if s.is_float]
+    assert floats
+    for target in floats:
+        raw = bytearray(wire.encode(name, **{s.name: 0 for s in m.signals}).data)
+        start = target.start // 8
+        raw[start:start + 4] = struct.pack("<f", value)
+        with pytest.raises(wire.WireError, match=target.name):
+            wire.decode(can.Message(arbitration_id=m.frame_id, is_extended_id=False, data=raw))
 
 
 def test_filters_name_exact_ids():

@@ -17,6 +17,7 @@ own copies (firmware.config.MODE_*, plant_emulator.driver.*_MODE) are tied to th
 """
 from __future__ import annotations
 
+import math
 from functools import cache, lru_cache
 from importlib import resources
 from importlib.abc import Traversable
@@ -132,11 +133,20 @@ def decode(msg: can.Message) -> tuple[str, dict[str, Any]]:
         m.assert_signals_encodable(values, scaling=True)   # the DBC ranges, applied to input
     except (cantools.database.DecodeError, cantools.database.EncodeError, ValueError) as exc:
         raise WireError(f"{m.name}: {exc}") from None
+    for key, v in values.items():
+        # A float32 NaN passes every range check (comparisons with NaN are false).
+        if isinstance(v, float) and not math.isfinite(v):
+            raise WireError(f"{m.name}: {key} is {v}")
     return m.name, dict(values)
 
 
 def name_of(msg: can.Message) -> str | None:
     return None if msg.is_extended_id else name_of_id(msg.arbitration_id)
+
+
+def id_key(arbitration_id: int) -> str:
+    """How frame counts are keyed: the message name, or the id in hex for a frame not in the DBC."""
+    return name_of_id(arbitration_id) or f"0x{arbitration_id:03x}"
 
 
 def name_of_id(arbitration_id: int) -> str | None:
