@@ -1,4 +1,6 @@
 """Terrain along the robot's straight path: a list of segments (length along the ground, slope).
+`load_terrain` takes a name (the paper's ditch, or a terrain file shipped in data/terrains/) or a
+JSON file's path.
 
 Distance s is measured along the ground from the start of the first segment. Before the start the
 first slope continues, past the end the last one does, so a robot that rolls back or drives on
@@ -7,8 +9,10 @@ still has ground under it.
 from __future__ import annotations
 
 import bisect
+import json
 import math
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -83,6 +87,14 @@ class Terrain:
 # 0.5 m level.
 DITCH = Terrain("ditch", (1.2, 1.5, 1.1, 0.5), (0.0, -47.0, 13.0, 0.0))
 BUILTIN = {"ditch": DITCH}
+# More terrains by name: the terrain files shipped in plant_emulator/data/terrains/NAME.json.
+_SHIPPED = resources.files("plant_emulator").joinpath("data/terrains")
+
+
+def shipped_names() -> tuple[str, ...]:
+    """The names --terrain accepts: the ditch, then the shipped terrain files."""
+    files = sorted(f.name[:-5] for f in _SHIPPED.iterdir() if f.name.endswith(".json")) if _SHIPPED.is_dir() else []
+    return (*BUILTIN, *files)
 
 
 def parse_terrain(doc: object, source: str = "<memory>") -> Terrain:
@@ -110,10 +122,13 @@ def parse_terrain(doc: object, source: str = "<memory>") -> Terrain:
 
 
 def load_terrain(spec: str) -> Terrain:
-    """A built-in terrain by name ('ditch') or a JSON terrain file by path."""
+    """A built-in terrain by name ('ditch', or a shipped file's name) or a JSON terrain file by path."""
     if spec in BUILTIN:
         return BUILTIN[spec]
+    if spec in shipped_names():
+        shipped = _SHIPPED.joinpath(f"{spec}.json")
+        return parse_terrain(json.loads(shipped.read_text()), source=f"{spec} (built in)")
     path = Path(spec)
     if not path.exists():
-        raise TerrainError(f"unknown terrain {spec!r}: not a built-in ({', '.join(BUILTIN)}) and no such file")
+        raise TerrainError(f"unknown terrain {spec!r}: not a built-in ({', '.join(shipped_names())}) and no such file")
     return parse_terrain(read_json(path, "terrain file", TerrainError), source=str(path))
