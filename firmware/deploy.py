@@ -38,18 +38,20 @@ LINK_LOSS_PERIODS = 10          # 0.5 s at 20 Hz: the driver's own 2 s is too lo
 
 
 EXPERIMENTS = ("identify",)
-IDENTIFY_MIN_DURATION_S = 7.5          # the rest and one direction's phases
+IDENTIFY_MIN_DURATION_S = 6.5          # the rest and one direction's phases
 IDENTIFY_DEFAULT_VOLTAGE = 6.0         # V: about 0.45 m/s with the assumed X80 set
 # One direction of the identification cycle, in seconds at a fraction of the amplitude: a low
 # and a high step (two steady speeds separate viscous damping from rolling resistance, the
-# rises give the inertia), a coast (deceleration by the road load alone, current zero), a PRBS
-# between 30 % and 100 % (bits of IDENTIFY_BIT_S, around the mechanical time constant of about
-# 0.13 s: the dynamics at many frequencies, never through standstill), and a coast again. The
-# next direction mirrors it, so the robot ends near where it started.
-IDENTIFY_STEPS = ((0.4, 1.5), (1.0, 1.5), (0.0, 1.0))
+# rises give the inertia), 0 V (the H-bridge shorts the motor: braking by the back-emf and the
+# road load, to a near standstill in about 0.3 s), a PRBS between 30 % and 100 % (bits of
+# IDENTIFY_BIT_S, around the mechanical time constant of about 0.13 s: the dynamics at many
+# frequencies, never through standstill), and 0 V again. The next direction mirrors it, so the
+# robot ends near where it started (about 1.5 m out at 6 V with the assumed X80 set). The 0 V
+# phases are short: standing still tells nothing and costs the fit its finest plant steps.
+IDENTIFY_STEPS = ((0.4, 1.5), (1.0, 1.5), (0.0, 0.4))
 IDENTIFY_PRBS = (16, 0.3, 1.0)          # bits, low and high level
 IDENTIFY_BIT_S = 0.15
-IDENTIFY_COAST_S = 1.0
+IDENTIFY_COAST_S = 0.4
 IDENTIFY_REST_S = 0.5                   # at rest first: the current AD's zero, the start at rest
 
 

@@ -106,7 +106,8 @@ def add_parsers(sub: Any) -> None:
         help="an open-loop experiment instead of a controller: identify = voltage steps, a PRBS "
              "and coasting, forwards and backwards, on level ground, at most --voltage-limit "
              f"(default {IDENTIFY_DEFAULT_VOLTAGE:g} V), for --duration (at least "
-             f"{IDENTIFY_MIN_DURATION_S:g} s; 30 s or more for `x80hil identify`)")
+             f"{IDENTIFY_MIN_DURATION_S:g} s; 30 s or more for `x80hil identify`), with the count-"
+             "difference estimator")
     p.add_argument("--out", default=None, help="output folder (needed unless --dry-run)")
     p.add_argument("--voltage-limit", type=float, default=None,
                    help="|V| per wheel (none: the controller's own limit)")
@@ -186,9 +187,12 @@ def cmd_board(args: argparse.Namespace) -> int:
 # -- deploy -----------------------------------------------------------------------------------------
 def experiment_scenario(kw: dict[str, Any]) -> Scenario:
     """The scenario an experiment deploys (the image of open loop, whose controller the schedule
-    replaces; on level ground): from the scenario settings, as deploy.json keeps them."""
-    kw = {k: v for k, v in kw.items() if k != "terrain"}
-    return replace(make_scenario("open-loop", **kw, label="identify"), terrain=LEVEL)
+    replaces; on level ground): from the scenario settings, as deploy.json keeps them. Its
+    estimator is the count difference: the Kalman filter's model is what the experiment is to
+    identify, and on a robot unlike the prior its innovations would trip the supervisor's
+    estimator check (the other checks stay)."""
+    kw = {k: v for k, v in kw.items() if k not in ("terrain", "estimator")}
+    return replace(make_scenario("open-loop", **kw, estimator="difference", label="identify"), terrain=LEVEL)
 
 
 def experiment_schedule(sc: Scenario, amplitude: float) -> list[float]:
@@ -330,6 +334,17 @@ def deploy_record(sc: Scenario, steps: list[StepLog], wiring: Wiring) -> RunReco
     return rec
 
 
+def settings_scenario(settings: dict[str, Any]) -> Scenario:
+    """The scenario a deploy ran, from its deploy.json (an experiment's, a preset's or a
+    controller's)."""
+    kw = {**settings["scenario"], "ts": settings["ts"]}
+    if settings.get("experiment") is not None:
+        return experiment_scenario(kw)
+    if settings["preset"]:
+        return preset_scenario(settings["preset"], **kw)
+    return make_scenario(settings["controller"], **kw)
+
+
 # -- replay -----------------------------------------------------------------------------------------
 def cmd_replay(args: argparse.Namespace) -> int:
     folder = Path(args.log_dir)
@@ -345,14 +360,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
     if image.controller not in CONTROLLERS:
         raise InputError(f"{folder}/image: unknown controller {image.controller!r}")
     check_output_folder(args.out)
-    kw = {**settings["scenario"], "ts": settings["ts"]}
+    sc = settings_scenario(settings)
     experiment = settings.get("experiment")
     if experiment is not None:
-        sc = experiment_scenario(kw)
         controller: Any = ScheduleController(experiment_schedule(sc, experiment["amplitude_v"]))
     else:
-        sc = (preset_scenario(settings["preset"], **kw) if settings["preset"]
-              else make_scenario(settings["controller"], **kw))
         controller = CONTROLLERS[image.controller].factory(image.config)
     core = FirmwareCore(image.config, controller)
     wiring = Wiring(**settings["wiring"])
