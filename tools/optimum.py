@@ -424,12 +424,25 @@ class CollocationResult:
 
 
 def solve_collocation(drive: Drive, limits: Limits, objective: str, intervals: int,
-                      guess: FullVoltage) -> CollocationResult:
+                      guess: FullVoltage, min_speed: float = 0.0, start: Trajectory | None = None) -> CollocationResult:
+    """`_collocate` from `start` (a coarser mesh's answer) when given, and from the full-voltage
+    crossing if that fails (IPOPT's restoration can declare a good start infeasible)."""
+    if start is not None:
+        try:
+            return _collocate(drive, limits, objective, intervals, guess, min_speed, start)
+        except InputError:
+            pass
+    return _collocate(drive, limits, objective, intervals, guess, min_speed, None)
+
+
+def _collocate(drive: Drive, limits: Limits, objective: str, intervals: int, guess: FullVoltage,
+               min_speed: float, start: Trajectory | None) -> CollocationResult:
     """Trapezoidal collocation in time, one phase per segment with its duration free (so the
     slope within each is constant and the NLP smooth), the intervals shared out by the
     full-voltage crossing's segment times; states s and v and the voltage at the nodes (linear
     between). The deadline is the sum of the phase durations. Started from the full-voltage
-    crossing (feasible whenever the deadline is), not from the DP's answer."""
+    crossing (feasible whenever the deadline is), not from the DP's answer. `min_speed` > 0 keeps
+    the speed above it after the start (for `confirm`)."""
     ca = _casadi()
     terrain = drive.terrain
     n_seg = len(terrain.lengths_m)
@@ -465,19 +478,26 @@ def solve_collocation(drive: Drive, limits: Limits, objective: str, intervals: i
     opti.subject_to(v[0] == 0)
     opti.subject_to(opti.bounded(-vlim, u, vlim))
     opti.subject_to(v >= 0)
+    if min_speed > 0:
+        opti.subject_to(v[1:] >= min_speed)
     opti.subject_to(durations >= 1e-3)
     opti.subject_to(ca.sum1(durations) <= limits.deadline_s)
     opti.minimize(energy)
-    # the start: the full-voltage crossing, node times spread evenly within each segment
-    t_guess = np.concatenate([[0.0], *[np.cumsum(np.full(per[j], guess.segment_times[j] / per[j]))
-                                        + sum(guess.segment_times[:j]) for j in range(n_seg)]])
-    opti.set_initial(s, np.interp(t_guess, guess.t, guess.s))
-    opti.set_initial(v, np.interp(t_guess, guess.t, guess.v))
-    opti.set_initial(u, np.full(n + 1, vlim))
-    opti.set_initial(durations, np.array(guess.segment_times))
+    # the start: the full-voltage crossing (or `start`), node times spread evenly within each segment
+    if start is None:
+        t_src, s_src, v_src, u_src = guess.t, guess.s, guess.v, np.full(guess.t.size, vlim)
+    else:
+        t_src, s_src, v_src, u_src = start.t, start.s, start.v, start.volts
+    seg_times = np.diff(np.interp([0.0, *drive.ends], s_src, t_src))
+    t_guess = np.concatenate([[0.0], *[np.cumsum(np.full(per[j], seg_times[j] / per[j])) + seg_times[:j].sum()
+                                        for j in range(n_seg)]])
+    v0, u0 = np.interp(t_guess, t_src, v_src), np.interp(t_guess, t_src, u_src)
+    opti.set_initial(s, np.interp(t_guess, t_src, s_src))
+    opti.set_initial(v, v0)
+    opti.set_initial(u, u0)
+    opti.set_initial(durations, seg_times)
     if objective == "drawn":
-        p_guess = drive.power(np.interp(t_guess, guess.t, guess.v), vlim)
-        opti.set_initial(drawn, np.maximum(p_guess, 0.0))
+        opti.set_initial(drawn, np.maximum(drive.power(v0, u0), 0.0))
     opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "sb": "yes", "tol": 1e-10,
                                                   "max_iter": 3000})
     try:
@@ -644,25 +664,39 @@ def check_limits(params: RobotParams, limits: Limits) -> None:
         raise InputError(f"--voltage-limit must be in (0, {params.battery_voltage:g}] V (the battery), got {v}")
 
 
+# The speed the confirmation's controls keep above when the optimum's own ones fail in the plant.
+CONFIRM_MIN_SPEED = 0.03
+
+
 def confirm(params: RobotParams, terrain: Terrain, drive: Drive, limits: Limits, objective: str, intervals: int,
-            guess: FullVoltage, tr: Trajectory, ts: float) -> tuple[Simulation, float]:
-    """The optimal controls, sampled at ts, run in the fixed-step plant. If the sampled controls
-    arrive after the deadline, the optimum is solved again for a deadline shortened by the
-    lateness (plus 1 ms) and run again: (the run, the shortening used)."""
-    margin = 0.0
-    for _ in range(5):
-        n = int(math.ceil((limits.deadline_s - margin) / ts)) + 1
+            guess: FullVoltage, tr: Trajectory, ts: float) -> tuple[Simulation, dict[str, float]]:
+    """The optimal controls, sampled at ts, run in the fixed-step plant. The optimum can reach a
+    crest or the finish line at almost no speed (its kinetic energy spent exactly), a knife edge
+    for controls played by the clock: played in the plant they can stall just short or arrive a
+    little late. Then a policy a little inside the optimum is run instead: the optimum with the
+    speed kept above CONFIRM_MIN_SPEED and the deadline shortened by the lateness plus 1 ms (or by
+    0.5 % more each time it stops short). Its energy is above the bound, and the gap is reported.
+    Returns (the run, what was changed)."""
+    changed = {"deadline_shortened_by_s": 0.0, "min_speed_mps": 0.0}
+    for _ in range(8):
+        n = int(math.ceil((limits.deadline_s - changed["deadline_shortened_by_s"]) / ts)) + 1
         sim = simulate(params, terrain, period_voltages(tr, ts, n), ts)
-        late = (sim.crossing_time_s or math.inf) - limits.deadline_s
-        if late <= 0:
-            return sim, margin
-        if not math.isfinite(late):
+        if sim.crossing_time_s is not None and sim.crossing_time_s <= limits.deadline_s:
+            return sim, changed
+        if sim.crossing_time_s is not None:
+            changed["deadline_shortened_by_s"] += sim.crossing_time_s - limits.deadline_s + 1e-3
+        elif changed["min_speed_mps"] == 0.0:
+            changed["min_speed_mps"] = CONFIRM_MIN_SPEED
+        else:
+            changed["deadline_shortened_by_s"] += 5e-3 * limits.deadline_s
+        deadline = limits.deadline_s - changed["deadline_shortened_by_s"]
+        if deadline < guess.time_s:
             break
-        margin += late + 1e-3
-        tr = solve_collocation(drive, replace(limits, deadline_s=limits.deadline_s - margin), objective,
-                               intervals, guess).trajectory
+        tr = solve_collocation(drive, replace(limits, deadline_s=deadline), objective, intervals, guess,
+                               min_speed=changed["min_speed_mps"], start=tr).trajectory
     raise InputError(f"the optimal controls, run in the plant at Ts {ts:g} s, do not cross by the deadline "
-                     f"{limits.deadline_s:g} s (too little slack for a {ts:g} s period)")
+                     f"{limits.deadline_s:g} s (too little slack for a {ts:g} s period, or too coarse a mesh: "
+                     "--intervals)")
 
 
 def compute_optimum(params: RobotParams, terrain: Terrain, limits: Limits, settings: Settings = Settings(),
@@ -695,7 +729,7 @@ def compute_optimum(params: RobotParams, terrain: Terrain, limits: Limits, setti
         co_rows, best = [], None
         for n in settings.meshes():
             say(f"{objective} energy: collocation, {n} intervals")
-            c = solve_collocation(drive, limits, objective, n, full)
+            c = solve_collocation(drive, limits, objective, n, full, start=None if best is None else best.trajectory)
             best = c
             co_rows.append({"intervals": c.intervals, "energy_j": c.trajectory.energy_j(objective),
                             "time_s": c.trajectory.time_s, "ipopt_iterations": c.iterations})
@@ -709,7 +743,8 @@ def compute_optimum(params: RobotParams, terrain: Terrain, limits: Limits, setti
         bound = co_rows[-1]["energy_j"]
         dp_value = dp_ext["value_j"] if dp_ext["value_j"] is not None else dp_rows[-1]["energy_j"]
         say(f"{objective} energy: the optimal controls in the fixed-step plant")
-        sim, margin = confirm(params, terrain, drive, limits, objective, settings.intervals, full, best.trajectory, ts)
+        sim, changed = confirm(params, terrain, drive, limits, objective, settings.intervals, full, best.trajectory,
+                               ts)
         qs = quasi_static_error(params, terrain, sim.volts, ts)
         sim_energy = sim.energy_net_j if objective == "net" else sim.energy_drawn_j
         full_energy = full_sim.energy_net_j if objective == "net" else full_sim.energy_drawn_j
@@ -721,7 +756,7 @@ def compute_optimum(params: RobotParams, terrain: Terrain, limits: Limits, setti
             "dp_finest_over_bound": dp_rows[-1]["energy_j"] / bound - 1.0,
             "plant_check": {"crossing_time_s": sim.crossing_time_s, "energy_net_j": sim.energy_net_j,
                             "energy_drawn_j": sim.energy_drawn_j, "over_bound": sim_energy / bound - 1.0,
-                            "deadline_shortened_by_s": margin, "ts": ts},
+                            **changed, "ts": ts},
             "quasi_static_error": qs,
             "full_voltage_to_finish_j": full_energy,
             "saving_vs_full_voltage": 1.0 - bound / full_energy,
