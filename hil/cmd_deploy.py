@@ -85,6 +85,9 @@ def add_parsers(sub: Any) -> None:
                    help="ms the board holds each host message before acting on it (emulated latency)")
     p.add_argument("--host-timeout", type=float, default=HOST_TIMEOUT_S,
                    help="seconds of board time without a host frame before every channel is suspended (0: never)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="after each sensor packet, wait (up to 0.1 s) for the host's answer before the next "
+                        "loop tick: commands never act late on a busy machine (tests); a real board never waits")
     _wiring_args(p)
     add_scenario_args(p)
     p.set_defaults(func=cmd_board)
@@ -176,7 +179,7 @@ def cmd_board(args: argparse.Namespace) -> int:
         for signum in (signal.SIGINT, signal.SIGTERM):
             signal.signal(signum, lambda *_: stop.set())
         stats = serve(board, links, args.time_scale, stop.is_set, host_timeout=args.host_timeout,
-                      command_delay=args.command_delay / 1000)
+                      command_delay=args.command_delay / 1000, wait_for_host=0.1 if args.lockstep else 0.0)
     finally:
         for link in links:
             link.close()

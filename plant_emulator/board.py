@@ -304,7 +304,8 @@ class InProcessLink:
 # -- the I/O shell ------------------------------------------------------------------------------
 def serve(board: Pms5005Board, links: list[Link], time_scale: float = 1.0,
           stop: Callable[[], bool] = lambda: False, duration: float | None = None,
-          host_timeout: float = HOST_TIMEOUT_S, command_delay: float = 0.0) -> dict[str, Any]:
+          host_timeout: float = HOST_TIMEOUT_S, command_delay: float = 0.0,
+          wait_for_host: float = 0.0) -> dict[str, Any]:
     """Run the board on the wall clock until `stop()` (or `duration` seconds of board time):
     its loop every LOOP_PERIOD_S / time_scale, its stream every SENSOR_PERIOD_S / time_scale, and
     whatever arrives on any link parsed and acted on in between. Replies go back on the link the
@@ -312,7 +313,10 @@ def serve(board: Pms5005Board, links: list[Link], time_scale: float = 1.0,
     peer). With no valid frame from a host for `host_timeout` seconds of board time (0: never),
     every channel is suspended. `command_delay` (board seconds, in whole loop ticks) holds each
     host message that long before the board acts on it: a link's and a board's latency, which a
-    real PMS5005 has and no source states."""
+    real PMS5005 has and no source states. `wait_for_host` (wall seconds, 0: never): after each
+    sensor packet, hold the clock until a host message arrives (or that long): a lockstep board
+    for tests on a busy machine, where a host answering late would have its command act ticks
+    late; a real board never waits."""
     parsers = [codec.StreamParser(expect_rid=codec.BOARD_ID) for _ in links]
     loop_dt = LOOP_PERIOD_S / time_scale
     per_packet = round(SENSOR_PERIOD_S / LOOP_PERIOD_S)
@@ -346,6 +350,22 @@ def serve(board: Pms5005Board, links: list[Link], time_scale: float = 1.0,
             if frames:
                 for link in links:
                     link.send(frames)
+            # Behind the wall clock (a busy machine, a high time scale), the next ticks would run
+            # back to back before the host could answer this packet, and its command would act
+            # ticks late; a real board's loop does not stall, so slip the clock instead: the host
+            # gets one loop period from the packet, as on time.
+            if wait_for_host > 0 and frames:
+                deadline = time.monotonic() + wait_for_host
+                answered = False
+                while not answered and time.monotonic() < deadline and not stop():
+                    for link, parser in zip(links, parsers):
+                        for msg in parser.feed(link.recv(0.001 / len(links))):
+                            last_host = k
+                            held.append((k + delay_ticks, msg, link))
+                            answered = True
+            behind = time.monotonic() - (t0 + k * loop_dt)
+            if behind > 0:
+                t0 += behind
     stats: dict[str, Any] = dict(board.stats)
     stats["channels"] = [{"enabled": c.enabled, "mode": c.mode, "pwm": c.pwm} for c in board.channels]
     for i, parser in enumerate(parsers):

@@ -63,7 +63,9 @@ UNOBSERVABLE = 1e-3         # ... whose effect is this small against the free on
 MIN_PERIODS_S = 10.0        # seconds of log at least (the experiment's first direction and more)
 MIN_VOLTAGE_SD = 0.5        # V: the commands must vary at least this much
 MIN_MOVING_FRACTION = 0.2   # of the periods with |V| > 1 V, the share in which a wheel's count changes
-MAX_SATURATED = 0           # current ADs at the AD's full scale
+# Current ADs this close to the full scale: clipped, or past where a real current mirror is linear
+# (also the firmware supervisor's over-current limit, hil/flash.py).
+SATURATION_FRACTION = 0.95
 
 
 @dataclass(frozen=True)
@@ -138,12 +140,12 @@ def check_measurements(m: Measurements, params: RobotParams) -> None:
         raise InputError(f"{m.name}: log too short: {m.n} periods ({seconds:.1f} s); identification needs "
                          f"at least {MIN_PERIODS_S:g} s (x80hil deploy --experiment identify --duration 30)")
     full = params.current_adc_full_scale
-    saturated = int((m.current_ad >= full).sum())
-    if saturated > MAX_SATURATED:
-        k = int(np.argmax((m.current_ad >= full).any(axis=1)))
-        raise InputError(f"{m.name}: saturated current: {saturated} AD readings at the full scale {full} "
-                         f"(first at {k * m.ts:.2f} s); the fit cannot use a clipped current: lower "
-                         "--voltage-limit")
+    over = m.current_ad >= SATURATION_FRACTION * full
+    if over.any():
+        k = int(np.argmax(over.any(axis=1)))
+        raise InputError(f"{m.name}: saturated current: {int(over.sum())} AD readings at or above "
+                         f"{100 * SATURATION_FRACTION:g} % of the full scale {full} (first at {k * m.ts:.2f} s); "
+                         "the fit cannot use a clipped current: lower --voltage-limit")
     if float(m.volts.std()) < MIN_VOLTAGE_SD or float(np.abs(m.volts).max()) < 1.0:
         raise InputError(f"{m.name}: no excitation: the voltage varies by {m.volts.std():.2f} V (SD) and "
                          f"peaks at {np.abs(m.volts).max():.2f} V; identification needs steps of a few volts "
