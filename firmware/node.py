@@ -69,6 +69,7 @@ class FirmwareShell(BusShell):
         self.counters = [0, 0]
         self.last_step_us = 0
         self.stats: dict[str, Any] = {"deadline_misses": 0, "stale_faults": 0, "supervisor_fault": None,
+                      "stale_feedback_frames": 0,
                       "bad_feedback": 0, "bad_frames": 0,
                       "missed_feedback": 0, "steps": 0, "step_time_ns": [], "step_index": [],
                       "release_lateness_ns": [], "period_ns": []}
@@ -94,10 +95,16 @@ class FirmwareShell(BusShell):
         if frame is None:
             return None
         name, sig = frame
-        if name == "EncoderFeedback":
-            self.enc = (sig["StepIndex"], (sig["CountsLeft"], sig["CountsRight"]))
-        elif name == "CurrentFeedback":
-            self.cur = (sig["StepIndex"], (sig["AdcLeft"], sig["AdcRight"]))
+        if name in ("EncoderFeedback", "CurrentFeedback"):
+            newest = self.enc if name == "EncoderFeedback" else self.cur
+            if newest is not None and sig["StepIndex"] <= newest[0]:
+                # A repeat or an older period's frame after a newer one: not the sensor's news.
+                self.stats["stale_feedback_frames"] += 1
+                self.err["ErrBadFeedback"] = 1
+            elif name == "EncoderFeedback":
+                self.enc = (sig["StepIndex"], (sig["CountsLeft"], sig["CountsRight"]))
+            else:
+                self.cur = (sig["StepIndex"], (sig["AdcLeft"], sig["AdcRight"]))
         elif name == "HilControl":
             self.runner_control(sig)
         elif name == "PlantStatus":

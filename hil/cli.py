@@ -11,10 +11,11 @@ import sys
 
 from tools import gains, kalman_design
 
-from . import cmd_deploy, cmd_hil, cmd_identify, cmd_info, cmd_offline, cmd_optimum
+from . import cmd_deploy, cmd_faults, cmd_hil, cmd_identify, cmd_info, cmd_offline, cmd_optimum
 from .errors import InputError, RunFailed, Terminated
 
-COMMAND_MODULES = (cmd_hil, cmd_offline, cmd_deploy, cmd_identify, cmd_info, cmd_optimum, gains, kalman_design)
+COMMAND_MODULES = (cmd_hil, cmd_offline, cmd_deploy, cmd_identify, cmd_info, cmd_optimum, cmd_faults, gains,
+                   kalman_design)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -139,6 +139,7 @@ class HilOptions:
     progress: Callable[[int, int], None] | None = None
     on_started: Callable[[list[Child]], None] | None = None   # for tests: the children, once started
     cancel: threading.Event | None = None          # set: the run stops (HilError) with all it started
+    firmware_bus: BusConfig | None = None          # the firmware on a bus of its own (a gateway between)
 
 
 def start_child(name: str, module: str, inputs: list[str], bus: BusConfig, clock: str,
@@ -268,10 +269,11 @@ def _run_in(work: Path, sc: Scenario, opts: HilOptions, reaper: Reaper) -> HilRe
             bus.send(msg)
             rec_.on_message_received(msg)      # our own frames are not echoed: log them
 
-        for name, module, inputs in (
-                ("plant_emulator", "plant_emulator", ["--setup", str(bundle / PLANT_SETUP)]),
-                ("firmware", CONTROLLERS[sc.controller].node_module, ["--image", str(bundle / IMAGE_DIR)])):
-            children.append(start_child(name, module, inputs, bus_cfg, clock, work))
+        for name, module, inputs, child_bus in (
+                ("plant_emulator", "plant_emulator", ["--setup", str(bundle / PLANT_SETUP)], bus_cfg),
+                ("firmware", CONTROLLERS[sc.controller].node_module, ["--image", str(bundle / IMAGE_DIR)],
+                 opts.firmware_bus or bus_cfg)):
+            children.append(start_child(name, module, inputs, child_bus, clock, work))
             reaper.watch(children[-1].proc)
         if opts.on_started is not None:
             opts.on_started(children)
@@ -331,8 +333,9 @@ def _run_in(work: Path, sc: Scenario, opts: HilOptions, reaper: Reaper) -> HilRe
                                       "coasting_periods": logdoc["coasting_periods"],
                                       "deadline_misses": fw_stats.get("deadline_misses"),
                                       "missed_feedback": fw_stats.get("missed_feedback"),
-                                      "rejected_commands": (plant_stats.get("bad_commands", 0)
-                                                            + plant_stats.get("stale_commands", 0)),
+                                      "rejected_commands": sum(plant_stats.get(key, 0) for key in (
+                                          "bad_commands", "stale_commands", "future_commands",
+                                          "foreign_mode_commands")),
                                       "rejected_feedback": fw_stats.get("bad_feedback")},
                      "faults": faults})
     sup = fw_stats.get("supervisor_fault")

@@ -16,8 +16,10 @@ run computes the offline run bit for bit (its feedback and command frames are th
 sensor readings and setpoints exactly; the truth frames carry the record in float32).
 
 Commands: a frame whose rolling counter does not advance (by 1..127, modulo 256) from the last
-accepted one of its motor is a repeat or stale (e.g. replayed by a third party on the bus): it is
-counted and not applied.
+accepted one of its motor is a repeat or stale (e.g. replayed by a third party on the bus); one
+that answers feedback not yet sent (StepIndex ahead of the plant's period), or of the other mode
+than the run's first command: forged. Each is counted and not applied, and none moves the
+counter on.
 
 Watchdog: no valid command (decodes within the DBC ranges, rolling counter advanced, both motors
 in one mode) for 100 ms (lockstep: 5 periods of 20 ms; realtime: wall clock) and
@@ -74,13 +76,15 @@ class PlantShell(BusShell):
         # Latest valid command per motor: (mode, setpoint Q16, step index low 16 bits).
         self.cmd: list[tuple[int, int, int] | None] = [None, None]
         self.last_counter: list[int | None] = [None, None]
+        self.mode: int | None = None        # the drive's mode, from the run's first valid command
         self.last_valid_step = -10**9       # plant step at which a valid command last arrived
         self.last_valid_time = float("-inf")
         self.k = 0
         self._t0 = 0.0
         self.stats: dict[str, Any] = {"late_commands": 0, "coast_periods": 0, "watchdog_trips": 0, "bad_commands": 0,
                                       "bad_frames": 0, "repeated_commands": 0,
-                                      "stale_commands": 0, "out_of_order_steps": 0, "overruns": 0,
+                                      "stale_commands": 0, "future_commands": 0, "foreign_mode_commands": 0,
+                                      "out_of_order_steps": 0, "overruns": 0,
                                       "tick_lateness_ns": []}
         self._truth_counter = 0
         self._coasting = False
@@ -116,11 +120,24 @@ class PlantShell(BusShell):
         name, sig = frame
         if name in wire.MOTOR_CMD:
             m = wire.MOTOR_CMD.index(name)
+            ahead = (sig["StepIndex"] - self.k) % 65536
+            if self.state in self.active_states and 0 < ahead < 32768:
+                # It answers feedback not yet sent: forged (its counter would shadow the real one).
+                self.stats["future_commands"] += 1
+                self.err["ErrBadCommand"] = 1
+                return name, sig
+            if self.mode is not None and sig["Mode"] != self.mode:
+                # The drive's mode is set by the run's first command; a frame of the other mode is
+                # not the firmware's.
+                self.stats["foreign_mode_commands"] += 1
+                self.err["ErrBadCommand"] = 1
+                return name, sig
             last = self.last_counter[m]
             advance = None if last is None else (sig["Counter"] - last) % 256
             if advance == 0:
-                # A repeated frame (a stuck sender) does not feed the watchdog.
+                # A repeated frame (a stuck sender, a duplicating gateway) does not feed the watchdog.
                 self.stats["repeated_commands"] += 1
+                self.err["ErrBadCommand"] = 1
                 return name, sig
             if advance is not None and advance >= 128:
                 # The counter ran back: a stale or forged frame (a third party replaying an old
@@ -129,6 +146,7 @@ class PlantShell(BusShell):
                 self.err["ErrBadCommand"] = 1
                 return name, sig
             self.last_counter[m] = sig["Counter"]
+            self.mode = sig["Mode"] if self.state in self.active_states else self.mode
             self.cmd[m] = (sig["Mode"], wire.phys_to_q(sig["Setpoint"]), sig["StepIndex"])
             c0, c1 = self.cmd
             if c0 is not None and c1 is not None and c0[0] == c1[0] and c0[2] == c1[2]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections import Counter
 from typing import Any
 
 import can
@@ -38,6 +39,7 @@ class BusShell:
         # The status frame's error bits, as the DBC names them.
         self.err: dict[str, int] = dict.fromkeys(wire.error_signals(self.status_message), 0)
         self.stats: dict[str, Any] = {}
+        self.sent: Counter[str] = Counter()     # frames sent, by message (the fault campaign's accounting)
         self._input_ids = frozenset(wire.frame_id(name) for name in self.inputs)
         self._hb_counter = 0
         self._next_hb = 0.0
@@ -78,6 +80,7 @@ class BusShell:
             self.bus.send(wire.encode(name, **signals))
         except BUS_GONE as exc:
             raise RunFailed(f"the bus is gone ({type(exc).__name__}: {exc})") from None
+        self.sent[name] += 1
 
     def receive(self, timeout: float) -> can.Message | None:
         try:
@@ -165,4 +168,5 @@ class BusShell:
             else:
                 self.poll(0.02)
         self.heartbeat(force=True)
+        self.stats["frames_sent"] = dict(self.sent)
         return self.stats
