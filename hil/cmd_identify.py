@@ -378,7 +378,8 @@ def report(result: Fit, logs: list[Measurements]) -> str:
         lines.append(f"  residual RMS {Path(name).name}: {parts}")
     lines.append(f"  current AD noise: {result.current_noise_ad:.2f} counts SD")
     for name, sep in result.separability.items():
-        lines.append(f"  held {name}: {sep['verdict']} (R² {sep['r2_by_free']:.5f})")
+        r2 = "" if "R²" in sep["verdict"] else f" (R² {sep['r2_by_free']:.5f})"
+        lines.append(f"  held {name}: {sep['verdict']}{r2}")
     return "\n".join(lines)
 
 

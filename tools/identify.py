@@ -316,7 +316,7 @@ def separability(problem: _Problem, x: np.ndarray, jac_free: np.ndarray,
             partners = [problem.names[i] for i in np.argsort(-np.abs(beta))[:2] if abs(beta[i]) > 0.05]
             verdict = f"not separable from {', '.join(partners)}"
         else:
-            verdict = (f"separable only in part (R² {r2:.2f}); held at its prior, since on level ground only "
+            verdict = (f"separable only in part (R² {r2:.2f}); held at its prior, since on the level only "
                        "the model's overrun law tells it apart (backwards, the rolling torque passes "
                        "overrun_efficiency, forwards 1/gearbox_efficiency)" if name == "gearbox_efficiency"
                        else f"separable in these logs (R² {r2:.2f}); held at its prior")
