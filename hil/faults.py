@@ -144,7 +144,7 @@ def run_fault(fault: Fault, work: Path) -> dict[str, Any]:
         try:
             run_hil(sc, opts, workdir=work / "run")
         except RunFailed as exc:
-            error = str(exc).splitlines()[0]
+            error = str(exc).splitlines()[0].split("; its stderr")[0]
     finally:
         for t in timers:
             t.join()
