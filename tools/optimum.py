@@ -578,22 +578,26 @@ def simulate(params: RobotParams, terrain: Terrain, volts: np.ndarray, ts: float
     return Simulation(crossing, e_net, e_drawn, plant.distance, volts[:k])
 
 
-def quasi_static_error(params: RobotParams, terrain: Terrain, volts: np.ndarray, ts: float) -> dict[str, float]:
-    """What the quasi-static current neglects, for one voltage sequence: measured (the plant with
-    its inductance against the plant with La/1000, the same sequence), and estimated to first
-    order in tau = La/Ra: each voltage step dV of a period at V makes the current lag its
-    quasi-static value by g dV/Ra for a time tau, which moves 2 g |V dV| tau/Ra of energy."""
+def quasi_static_error(params: RobotParams, terrain: Terrain, volts: np.ndarray, ts: float) -> dict[str, Any]:
+    """What the quasi-static current neglects, for one voltage sequence: estimated to first order
+    in tau = La/Ra (each voltage step dV of a period at V makes the current lag its quasi-static
+    value by g dV/Ra for a time tau, which moves 2 g |V dV| tau/Ra of energy, both motors), and
+    measured: the plant with its inductance against the plant with La/1000, the same sequence,
+    each to its own finish line. Where the optimum crawls over a crest (the hill), the slightly
+    different torque timing can leave one of the two stalled on it: the measurement is then None
+    (the sequence played by the clock is a knife edge there, not the inductance's doing)."""
     fast = params_from_values({**params.values(), "armature_inductance": params.armature_inductance * 1e-3},
                               source=f"{params.source} with La/1000")
     a, b = simulate(params, terrain, volts, ts), simulate(fast, terrain, volts, ts)
     tau = params.armature_inductance / params.armature_resistance
     dv = np.diff(np.concatenate([[0.0], volts]))
     estimate = float(np.sum(2.0 * params.armature_gain * np.abs(volts * dv) * tau / params.armature_resistance))
+    both = a.crossing_time_s is not None and b.crossing_time_s is not None
     return {"tau_s": tau,
-            "measured_net_j": a.energy_net_j - b.energy_net_j,
-            "measured_drawn_j": a.energy_drawn_j - b.energy_drawn_j,
-            "measured_crossing_s": (a.crossing_time_s or math.nan) - (b.crossing_time_s or math.nan),
-            "first_order_estimate_j": estimate}
+            "first_order_estimate_j": estimate,
+            "measured_net_j": a.energy_net_j - b.energy_net_j if both else None,
+            "measured_drawn_j": a.energy_drawn_j - b.energy_drawn_j if both else None,
+            "measured_crossing_s": (a.crossing_time_s or 0.0) - (b.crossing_time_s or 0.0) if both else None}
 
 
 # -- the whole computation -------------------------------------------------------------------------
@@ -673,9 +677,10 @@ def confirm(params: RobotParams, terrain: Terrain, drive: Drive, limits: Limits,
     """The optimal controls, sampled at ts, run in the fixed-step plant. The optimum can reach a
     crest or the finish line at almost no speed (its kinetic energy spent exactly), a knife edge
     for controls played by the clock: played in the plant they can stall just short or arrive a
-    little late. Then a policy a little inside the optimum is run instead: the optimum with the
-    speed kept above CONFIRM_MIN_SPEED and the deadline shortened by the lateness plus 1 ms (or by
-    0.5 % more each time it stops short). Its energy is above the bound, and the gap is reported.
+    little late. Then a policy a little inside the optimum is run instead: the optimum for a
+    deadline 1 ms plus the lateness before the policy's own arrival, or, where it stalls or is more than 2 % late,
+    with the speed kept above CONFIRM_MIN_SPEED (doubled each time). Its energy is above the
+    bound, and the gap is reported.
     Returns (the run, what was changed)."""
     changed = {"deadline_shortened_by_s": 0.0, "min_speed_mps": 0.0}
     for _ in range(8):
@@ -683,12 +688,13 @@ def confirm(params: RobotParams, terrain: Terrain, drive: Drive, limits: Limits,
         sim = simulate(params, terrain, period_voltages(tr, ts, n), ts)
         if sim.crossing_time_s is not None and sim.crossing_time_s <= limits.deadline_s:
             return sim, changed
-        if sim.crossing_time_s is not None:
-            changed["deadline_shortened_by_s"] += sim.crossing_time_s - limits.deadline_s + 1e-3
-        elif changed["min_speed_mps"] == 0.0:
-            changed["min_speed_mps"] = CONFIRM_MIN_SPEED
-        else:
-            changed["deadline_shortened_by_s"] += 5e-3 * limits.deadline_s
+        late = (sim.crossing_time_s or math.inf) - limits.deadline_s
+        if late < 0.02 * limits.deadline_s:
+            # aim earlier than the policy's own arrival (the deadline may not bind it) by the lateness
+            aim = min(limits.deadline_s - changed["deadline_shortened_by_s"], tr.time_s) - late - 1e-3
+            changed["deadline_shortened_by_s"] = limits.deadline_s - aim
+        else:       # stalled, or far too late: a crawl the clock cannot play; keep faster
+            changed["min_speed_mps"] = 2 * changed["min_speed_mps"] or CONFIRM_MIN_SPEED
         deadline = limits.deadline_s - changed["deadline_shortened_by_s"]
         if deadline < guess.time_s:
             break
@@ -697,6 +703,31 @@ def confirm(params: RobotParams, terrain: Terrain, drive: Drive, limits: Limits,
     raise InputError(f"the optimal controls, run in the plant at Ts {ts:g} s, do not cross by the deadline "
                      f"{limits.deadline_s:g} s (too little slack for a {ts:g} s period, or too coarse a mesh: "
                      "--intervals)")
+
+
+def trust(objective: str, o: dict[str, Any]) -> str:
+    """Why the bound holds and how tight it is, in one paragraph from the figures."""
+    bound = o["bound_j"]
+    dp = [g["energy_j"] for g in o["dp"]["grids"]]
+    co = [m["energy_j"] for m in o["collocation"]["meshes"]]
+    co_corr = o["collocation"]["extrapolated"]["correction_j"] or 0.0
+    pc, qs = o["plant_check"], o["quasi_static_error"]
+    pc_e = pc["energy_net_j"] if objective == "net" else pc["energy_drawn_j"]
+    measured = ("not comparable (one of the two stalls on a crest)" if qs["measured_net_j"] is None
+                else f"measured {qs['measured_net_j']:+.4f} J net, {qs['measured_drawn_j']:+.4f} J drawn")
+    changed = ("" if not (pc["min_speed_mps"] or pc["deadline_shortened_by_s"]) else
+               f" (the optimum's own controls stall or arrive late when played by the clock, so the policy "
+               f"run keeps above {pc['min_speed_mps']:g} m/s and aims {pc['deadline_shortened_by_s']:.3f} s early)")
+    return (f"Bound {bound:.4f} J: direct collocation at its finest mesh, converged to {abs(co_corr):.4f} J "
+            f"(meshes {', '.join(f'{e:.4f}' for e in co)} J). The DP, whose every path is a trajectory the model "
+            f"drives (so each grid's figure lies above the optimum), falls with the grid "
+            f"({', '.join(f'{e:.4f}' for e in dp)} J) and extrapolates to "
+            f"{bound * (1 + o['dp_extrapolated_over_bound']):.4f} J, "
+            f"{100 * o['dp_extrapolated_over_bound']:+.2f} % from the bound. Quasi-static current: first-order "
+            f"estimate {qs['first_order_estimate_j']:.4f} J, {measured}. In the fixed-step plant at Ts "
+            f"{pc['ts']:g} s{changed}: crosses at {pc['crossing_time_s']:.3f} s for {pc_e:.4f} J, "
+            f"{100 * pc['over_bound']:+.2f} % from the bound: the bound is reached by a policy of held "
+            f"voltages, so it is tight to about that figure.")
 
 
 def compute_optimum(params: RobotParams, terrain: Terrain, limits: Limits, settings: Settings = Settings(),
@@ -762,6 +793,8 @@ def compute_optimum(params: RobotParams, terrain: Terrain, limits: Limits, setti
             "saving_vs_full_voltage": 1.0 - bound / full_energy,
             "segments": _segment_energies(drive, best.trajectory.t, best.trajectory.s, best.trajectory.power_w),
         }
+    for name, o in objectives.items():
+        o["trust"] = trust(name, o)
     fv_power = drive.power(full.v, limits.voltage_limit_v)
     opt.full_power = fv_power
     opt.doc = {
