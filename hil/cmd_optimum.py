@@ -96,7 +96,8 @@ def cmd_optimum(args: argparse.Namespace) -> int:
 
 def summary(doc: dict[str, Any]) -> list[str]:
     fv = doc["full_voltage"]
-    lines = [f"{doc['terrain']['name']} by {doc['deadline_s']:g} s within {doc['voltage_limit_v']:g} V "
+    lines = [f"{doc['terrain']['name']} by {doc['deadline_s']:g} s within {doc['voltage_limit_v']:g} V, "
+             f"parameters {doc['params']['file']} "
              f"(full voltage all the way: {fv['time_s']:.2f} s, to the finish {fv['energy_net_j']:.3f} J net, "
              f"{fv['energy_drawn_j']:.3f} J drawn)"]
     for name, o in doc["objectives"].items():
