@@ -89,6 +89,10 @@ def main(argv=None) -> int:
     pj = pl["period_jitter_us"]
     print(f"            plant tick jitter p50 {_p(pj):.1f} us, p99 {_p(pj, 'p99'):.1f} us; "
           f"late commands {pl['late_commands']}; lost frames {rt.hil['lost_total']}")
+    for who, st in (("firmware", fw), ("plant", pl)):
+        sched = st.get("scheduler") or {}
+        print(f"            {who} scheduling: {sched.get('policy')} on CPUs {sched.get('cpus')}"
+              + (f" ({sched['refused']})" if sched.get("refused") else "") + ", 0.3 ms spin before each deadline")
     print(f"lockstep  : {args.duration:g} s simulated in {ls.hil['wall_time_s']:.2f} s wall = {speed:.1f}x "
           f"real time [{'ok' if ok_speed else 'MISSED'}: target >= 5x] "
           f"({t2 - t1:.2f} s incl. process start and stop)")

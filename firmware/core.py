@@ -55,13 +55,19 @@ class FirmwareCore:
         """The supervisor's latched fault bits (firmware/supervisor.py); 0: none."""
         return 0 if self.supervisor is None else self.supervisor.faults
 
-    def step(self, counts: tuple[int, int], adc: tuple[int, int], periods: int = 1) -> tuple[int, int]:
+    def step(self, counts: tuple[int, int], adc: tuple[int, int], periods: int = 1,
+             applied: tuple[int, int] | None = None) -> tuple[int, int]:
         """One control period: sensor readings in, the two setpoints (Q16, unit by `mode`) out.
         `periods` is the number of control periods since the previous step: more than one when
         feedback frames were lost, and the estimators then account for the time that passed (at
-        most MAX_PERIODS; a longer gap restarts the Kalman filters from this reading)."""
+        most MAX_PERIODS; a longer gap restarts the Kalman filters from this reading).
+        `applied`: the setpoints the drive really ran on over the period that just ended, when
+        the drive says (a late command leaves the previous one applied, a coasting motor 0);
+        None: the last setpoints this step returned."""
         if periods < 1:
             raise ValueError(f"periods must be >= 1, got {periods}")
+        if applied is not None:
+            self.command_q[0], self.command_q[1] = applied
         if self.kalman is not None:
             if periods > MAX_PERIODS:
                 self.restarts += 1

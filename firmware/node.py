@@ -39,6 +39,7 @@ from .image import Image, load_image
 from .supervisor import FAULT_SIGNALS
 
 HEARTBEAT_S = 0.1
+COASTED = 15            # CurrentFeedback.AppliedAge*: the motor coasted (no command applied)
 STALE_REALTIME_S = 0.1
 STALE_LOCKSTEP_S = 1.0
 IDLE_TIMEOUT_S = 60.0
@@ -67,9 +68,13 @@ class FirmwareShell(BusShell):
         self.last_used = -1                  # step index of the feedback last stepped on
         self.last_feedback_time = 0.0
         self.counters = [0, 0]
+        # The commands sent for the last 16 steps, by step index mod 16: (step index, setpoints);
+        # the plant's feedback says which of them each motor ran on (applied_age).
+        self.sent_cmds: list[tuple[int, tuple[int, int]]] = [(-1, (0, 0))] * 16
+        self.applied_age = (0, 0)
         self.last_step_us = 0
         self.stats: dict[str, Any] = {"deadline_misses": 0, "stale_faults": 0, "supervisor_fault": None,
-                      "stale_feedback_frames": 0,
+                      "stale_feedback_frames": 0, "held_commands_learned": 0,
                       "bad_feedback": 0, "bad_frames": 0,
                       "missed_feedback": 0, "steps": 0, "step_time_ns": [], "step_index": [],
                       "release_lateness_ns": [], "period_ns": []}
@@ -105,6 +110,7 @@ class FirmwareShell(BusShell):
                 self.enc = (sig["StepIndex"], (sig["CountsLeft"], sig["CountsRight"]))
             else:
                 self.cur = (sig["StepIndex"], (sig["AdcLeft"], sig["AdcRight"]))
+                self.applied_age = (sig["AppliedAgeLeft"], sig["AppliedAgeRight"])
         elif name == "HilControl":
             self.runner_control(sig)
         elif name == "PlantStatus":
@@ -132,10 +138,12 @@ class FirmwareShell(BusShell):
         missing, so the core's estimators divide the count difference by the true time."""
         assert self.enc is not None and self.cur is not None
         periods = k - self.last_used
+        applied = self.applied(k)
         t0 = time.perf_counter_ns()
-        cmd = self.core.step(self.enc[1], self.cur[1], periods=periods)
+        cmd = self.core.step(self.enc[1], self.cur[1], periods=periods, applied=applied)
         dt = time.perf_counter_ns() - t0
         self.send_commands(cmd, k)
+        self.sent_cmds[k & 15] = (k, cmd)
         if self.core.faults and self.stats["supervisor_fault"] is None:
             errors = [name for bit, name in FAULT_SIGNALS if self.core.faults & bit]
             self.stats["supervisor_fault"] = {"step_index": k, "errors": errors}
@@ -149,6 +157,25 @@ class FirmwareShell(BusShell):
         self.stats["steps"] += 1
         self.stats["step_time_ns"].append(dt)
         self.stats["step_index"].append(k)
+
+    def applied(self, k: int) -> tuple[int, int] | None:
+        """What each motor ran on over period k-1, by the plant's AppliedAge: the command sent for
+        step k-1-age, 0 for a coasting motor; None (the core assumes its last command) when a
+        command is one this shell did not send (its feedback was lost) or there is nothing yet."""
+        if k == 0:
+            return None
+        out = []
+        for age in self.applied_age:
+            if age == COASTED:
+                out.append(0)
+                continue
+            step, cmd = self.sent_cmds[(k - 1 - age) & 15]
+            if step != k - 1 - age:
+                return None
+            out.append(cmd[len(out)])
+        if (out[0], out[1]) != (self.core.command_q[0], self.core.command_q[1]):
+            self.stats["held_commands_learned"] += 1
+        return out[0], out[1]
 
     @property
     def stale(self) -> bool:
@@ -195,11 +222,7 @@ class FirmwareShell(BusShell):
         last_release = None
         while not self._stop and self.state in self.active_states:
             release = self._t0 + ts / 2 + j * ts
-            while not self._stop:
-                remaining = release - time.monotonic()
-                if remaining <= 0:
-                    break
-                self.poll(remaining)
+            self.wait_until(release)
             if self._stop or self.state not in self.active_states:
                 return
             woke = time.monotonic()

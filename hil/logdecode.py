@@ -162,6 +162,8 @@ def firmware_summary(st: dict[str, Any], ts: float) -> dict[str, Any]:
         "release_lateness_us": percentiles_us(st.get("release_lateness_ns", [])),
         "exit_code": st.get("exit_code"),
         "packages": st.get("packages"),
+        "scheduler": st.get("scheduler"),
+        "held_commands_learned": st.get("held_commands_learned"),
     }
 
 
@@ -169,8 +171,8 @@ def plant_summary(st: dict[str, Any], ts: float) -> dict[str, Any]:
     late = st.get("tick_lateness_ns", [])
     return {k: st.get(k) for k in ("late_commands", "coast_periods", "watchdog_trips", "bad_commands",
                                    "bad_frames", "repeated_commands", "stale_commands", "out_of_order_steps",
-                                   "overruns",
-                                   "exit_code")} | {
+                                   "future_commands", "foreign_mode_commands", "overruns",
+                                   "exit_code", "scheduler")} | {
         "tick_lateness_us": percentiles_us(late),
         "period_jitter_us": percentiles_us(list(np.diff(late)) if len(late) > 1 else [], absolute=True),
     }

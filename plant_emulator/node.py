@@ -9,7 +9,10 @@ Per control period k the plant
   3. applies the motor commands answering feedback k (or, if none came in time, holds the last
      valid one and flags the period late), steps the physics one period,
   4. publishes EncoderFeedback(k+1), CurrentFeedback(k+1) and then the truth group of period k
-     (TruthIndex then four Truth* frames, float32) for the run record.
+     (TruthIndex then four Truth* frames, float32) for the run record. CurrentFeedback also says
+     which command each motor ran on over period k (its age: 0 on time, more when a late or lost
+     command left the previous one held, 15 coasting), as a board's firmware knows its own PWM:
+     the firmware's estimator takes the voltage applied, not the one it meant to apply.
 After the last period it publishes a Final truth group (the state after the run) and its status
 says DONE. The same calls in the same order as hil/offline.py, so with the same seed a lockstep
 run computes the offline run bit for bit (its feedback and command frames are the offline run's
@@ -48,6 +51,7 @@ HEARTBEAT_S = 0.1
 WATCHDOG_S = 0.1
 COMMAND_WAIT_S = 0.5        # lockstep: how long a Step waits for its commands (wall clock)
 IDLE_TIMEOUT_S = 60.0       # no frame from the runner for this long: give up
+COASTED = 15                # CurrentFeedback.AppliedAge*: no command applied (or one 15+ periods old)
 
 
 class PlantShell(BusShell):
@@ -77,6 +81,8 @@ class PlantShell(BusShell):
         self.cmd: list[tuple[int, int, int] | None] = [None, None]
         self.last_counter: list[int | None] = [None, None]
         self.mode: int | None = None        # the drive's mode, from the run's first valid command
+        # Per motor, the age in periods of the command applied over the last period (COASTED: none).
+        self.applied_age = [COASTED, COASTED]
         self.last_valid_step = -10**9       # plant step at which a valid command last arrived
         self.last_valid_time = float("-inf")
         self.k = 0
@@ -96,7 +102,8 @@ class PlantShell(BusShell):
     def publish_feedback(self) -> None:
         counts, adc = self.sensors.read(self.plant.wheel_travel, self.plant.mean_current)
         self.send("EncoderFeedback", CountsLeft=counts[0], CountsRight=counts[1], StepIndex=self.k)
-        self.send("CurrentFeedback", AdcLeft=adc[0], AdcRight=adc[1], StepIndex=self.k)
+        self.send("CurrentFeedback", AdcLeft=adc[0], AdcRight=adc[1], StepIndex=self.k,
+                  AppliedAgeLeft=self.applied_age[0], AppliedAgeRight=self.applied_age[1])
 
     def publish_truth(self, k: int, smp: Sample, final: bool, late: bool) -> None:
         p = self.plant
@@ -192,6 +199,7 @@ class PlantShell(BusShell):
             self.stats["coast_periods"] += 1
             self.plant.step(0.0, 0.0)
             self.set_state(wire.PLANT_COASTING)
+            self.applied_age = [COASTED, COASTED]
         else:
             if self._coasting:
                 self._coasting = False
@@ -202,6 +210,8 @@ class PlantShell(BusShell):
             if drv is None:
                 drv = self.drivers[mode] = make_driver(mode, self.plant, self.setup.driver_voltage_limit)
             drv.step(wire.q_to_phys(c0[1]), wire.q_to_phys(c1[1]))
+            # How old each applied command is: the next feedback tells the firmware.
+            self.applied_age = [min((k - c[2]) % 65536, COASTED) for c in (c0, c1)]
         self.k = k + 1
         # Feedback first: it is on the loop's critical path, the truth is for the record only.
         if self.k < self.n:
@@ -240,11 +250,7 @@ class PlantShell(BusShell):
 
     def realtime(self) -> None:
         due = self._t0 + (self.k + 1) * self.ts
-        while not self._stop:
-            remaining = due - time.monotonic()
-            if remaining <= 0:
-                break
-            self.poll(remaining)
+        self.wait_until(due)
         if self._stop:
             return
         lateness = time.monotonic() - due

@@ -13,8 +13,9 @@ from hil.faults import CATALOGUE
 
 from conftest import processes_matching
 
-SAMPLE = ("plant stopped 300 ms", "firmware stopped 300 ms", "10 % frames dropped", "frames reordered",
-          "forged command, future StepIndex", "encoder jump", "ADC stuck at full scale", "NaN and inf in a float")
+SAMPLE = ("plant stopped 300 ms", "firmware stopped 300 ms", "10 % frames dropped", "frames delayed 1 period",
+          "frames reordered", "forged command, future StepIndex", "encoder jump", "ADC stuck at full scale",
+          "NaN and inf in a float")
 
 
 def test_the_catalogue_has_every_fault_the_issue_lists():
@@ -44,6 +45,10 @@ def test_a_sample_of_the_campaign_detects_each_fault_and_accounts_for_every_fram
         assert r["frames_accounted"].startswith("yes"), (name, r)
         if "safe_state" in r:
             assert r["safe_state_after_periods"] is not None and r["safe_state_after_periods"] <= 2, (name, r)
+    # finding 9: late and lost commands leave the previous one applied, the plant says so, and the
+    # firmware's filter follows: no fault is declared on an intact robot, only late periods
+    for name in ("10 % frames dropped", "frames delayed 1 period"):
+        assert rows[name]["declared_after_periods"] is None, rows[name]
     assert rows["encoder jump"]["declared_by"] == "firmware: ErrEstimator"
     assert rows["ADC stuck at full scale"]["declared_by"] == "firmware: ErrOverCurrent"
     assert "refused a frame (TruthCurrent)" in rows["NaN and inf in a float"]["declared_by"]

@@ -2,6 +2,7 @@
 127.0.0.1 by default, SocketCAN vcan0 where it exists)."""
 from __future__ import annotations
 
+import copy
 import json
 import os
 import signal
@@ -471,7 +472,8 @@ def test_firmware_stops_driving_on_stale_feedback(bus_client, bus_process, tmp_p
     _send(bus_client, "HilControl", Command=wire.CMD_START, Clock=wire.CLOCK_LOCKSTEP, Counter=0)
     for k in range(5):
         _send(bus_client, "EncoderFeedback", CountsLeft=k, CountsRight=k, StepIndex=k)
-        _send(bus_client, "CurrentFeedback", AdcLeft=10, AdcRight=10, StepIndex=k)
+        _send(bus_client, "CurrentFeedback", AdcLeft=10, AdcRight=10, StepIndex=k, AppliedAgeLeft=0,
+              AppliedAgeRight=0)
         _, cmd = tap.wait(lambda n, s, k=k: n == "MotorCmdRight" and s["StepIndex"] == k, 5)
         assert cmd["Setpoint"] != 0.0            # PID drives
     t0 = time.monotonic()
@@ -586,7 +588,47 @@ def test_drain_goes_on_past_a_bad_frame():
     bad = wire.encode("EncoderFeedback", CountsLeft=1, CountsRight=1, StepIndex=0)
     bad.data = bad.data[:3]                                  # truncated: does not decode
     bus.inbox.extend([bad, wire.encode("EncoderFeedback", CountsLeft=5, CountsRight=6, StepIndex=7),
-                      wire.encode("CurrentFeedback", AdcLeft=10, AdcRight=11, StepIndex=7)])
+                      wire.encode("CurrentFeedback", AdcLeft=10, AdcRight=11, StepIndex=7, AppliedAgeLeft=0,
+                                  AppliedAgeRight=0)])
     fw.drain()
     assert fw.stats["bad_frames"] == 1 and fw.stats["bad_feedback"] == 1
     assert fw.enc == (7, (5, 6)) and fw.cur == (7, (10, 11)) and fw.ready() == 7
+
+
+def _feedback(k, counts, adc, ages):
+    return [wire.encode("EncoderFeedback", CountsLeft=counts[0], CountsRight=counts[1], StepIndex=k),
+            wire.encode("CurrentFeedback", AdcLeft=adc[0], AdcRight=adc[1], StepIndex=k,
+                        AppliedAgeLeft=ages[0], AppliedAgeRight=ages[1])]
+
+
+@pytest.mark.timeout(30)
+def test_the_estimator_takes_the_command_the_plant_applied():
+    """Issue 11, finding 9: CurrentFeedback's AppliedAge says which command each motor ran on; a
+    late command left the previous one applied (age 1), a coasting motor 0 V (15). The core's
+    filter is then fed that voltage: the same state as a core that had sent it."""
+    sc = make_scenario("pid", estimator="kalman", duration=0.5)
+    readings = []
+    run_offline(sc, step=lambda k, core, plant, counts, adc: (readings.append((counts, adc)),
+                                                              core.step(counts, adc))[1])
+    bus, peer = _LoopBus(), _LoopBus()
+    bus.peer, peer.peer = peer, bus
+    fw = FirmwareShell(build_core(sc), bus, "lockstep")
+    for k in range(12):                               # PID from rest: large, changing commands
+        bus.inbox.extend(_feedback(k, *readings[k], (0, 0)))
+        fw.drain()
+        fw.control(fw.ready())
+    sent = {k: fw.sent_cmds[k & 15][1] for k in range(12)}
+    assert sent[10] != sent[11] and not fw.core.faults
+    # Period 11: the left motor still ran on step 10's command (late), the right one coasted.
+    bus.inbox.extend(_feedback(12, *readings[12], (1, 15)))
+    fw.drain()
+    assert fw.applied(12) == (sent[10][0], 0)
+    twin, naive = copy.deepcopy(fw.core), copy.deepcopy(fw.core)
+    twin.command_q = [sent[10][0], 0]                # as if it had sent exactly that
+    out = fw.core.step(fw.enc[1], fw.cur[1], applied=fw.applied(12))
+    assert out == twin.step(fw.enc[1], fw.cur[1])
+    assert fw.core.speed_q == twin.speed_q and fw.core.current_q == twin.current_q
+    naive.step(fw.enc[1], fw.cur[1])                 # believing its own step-11 command applied
+    assert naive.current_q != fw.core.current_q
+    # an age that points at a step this shell never answered: unknown, the core keeps its own
+    assert fw.applied(40) is None and fw.stats["held_commands_learned"] >= 1

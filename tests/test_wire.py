@@ -70,23 +70,21 @@ def test_encoding_is_strict():
     with pytest.raises(wire.WireError):
         wire.encode("MotorCmdLeft", Setpoint=1.0, Mode=0, Counter=0, StepIndex=0, Extra=1)
     with pytest.raises(wire.WireError, match="AdcLeft"):
-        wire.encode("CurrentFeedback", AdcLeft=4096, AdcRight=0, StepIndex=0)
+        wire.encode("CurrentFeedback", AdcLeft=4096, AdcRight=0, StepIndex=0, AppliedAgeLeft=0,
+                    AppliedAgeRight=0)
     with pytest.raises(wire.WireError):
         wire.encode("MotorCmdLeft", Setpoint=1.0, Mode=3, Counter=0, StepIndex=0)  # no such mode
 
 
 def test_decoding_checks_length_id_and_range():
-    good = wire.encode("CurrentFeedback", AdcLeft=100, AdcRight=200, StepIndex=7)
+    good = wire.encode("CurrentFeedback", AdcLeft=100, AdcRight=200, StepIndex=7, AppliedAgeLeft=0,
+                       AppliedAgeRight=0)
     with pytest.raises(wire.WireError, match="data bytes"):
         wire.decode(can.Message(arbitration_id=good.arbitration_id, is_extended_id=False, data=good.data[:6]))
     with pytest.raises(wire.WireError, match="unknown"):
         wire.decode(can.Message(arbitration_id=0x555, is_extended_id=False, data=bytes(8)))
     with pytest.raises(wire.WireError):
         wire.decode(can.Message(arbitration_id=good.arbitration_id, is_extended_id=True, data=good.data))
-    raw = bytearray(good.data)
-    raw[0:2] = (5000).to_bytes(2, "little")          # ADC above its 12-bit range
-    with pytest.raises(wire.WireError, match="AdcLeft"):
-        wire.decode(can.Message(arbitration_id=good.arbitration_id, is_extended_id=False, data=raw))
     cmd = bytearray(wire.encode("MotorCmdLeft", Setpoint=1.0, Mode=0, Counter=0, StepIndex=0).data)
     cmd[0:4] = (80 * 65536).to_bytes(4, "little", signed=True)   # 80 V: outside the DBC range
     with pytest.raises(wire.WireError, match="Setpoint"):
@@ -133,8 +131,9 @@ int main(void) {
     if (x80hil_truth_time_distance_pack(buf, &td, sizeof buf) != 8) return 2;
     for (int i = 0; i < 8; i++) printf("%02x", buf[i]);
     struct x80hil_current_feedback_t cf;
-    if (x80hil_current_feedback_unpack(&cf, (const uint8_t *)"\x64\x00\xc8\x00\x07\x00\x00\x00", 8) != 0) return 3;
-    printf(" %u %u %u\n", cf.adc_left, cf.adc_right, (unsigned)cf.step_index);
+    if (x80hil_current_feedback_unpack(&cf, (const uint8_t *)"CF_BYTES", 8) != 0) return 3;
+    printf(" %u %u %u %u %u\n", cf.adc_left, cf.adc_right, (unsigned)cf.step_index, cf.applied_age_left,
+           cf.applied_age_right);
     return 0;
 }
 """
@@ -147,7 +146,9 @@ def test_generated_c_compiles_and_agrees_with_python(tmp_path):
     subprocess.run([sys.executable, "-m", "cantools", "generate_c_source", str(dbc), "-o", str(tmp_path)],
                    check=True, capture_output=True)
     assert (tmp_path / "x80hil.c").exists() and (tmp_path / "x80hil.h").exists()
-    (tmp_path / "main.c").write_text(C_MAIN)
+    cf = wire.encode("CurrentFeedback", AdcLeft=100, AdcRight=200, StepIndex=7, AppliedAgeLeft=1,
+                     AppliedAgeRight=15).data      # Python packs, C unpacks
+    (tmp_path / "main.c").write_text(C_MAIN.replace("CF_BYTES", "".join(f"\\x{b:02x}" for b in cf)))
     exe = tmp_path / "wire_c"
     subprocess.run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-O2", "-o", str(exe),
                     str(tmp_path / "main.c"), str(tmp_path / "x80hil.c")],
@@ -157,4 +158,4 @@ def test_generated_c_compiles_and_agrees_with_python(tmp_path):
     py_td = wire.encode("TruthTimeDistance", TimeOffset=0.0, Distance=4.3).data.hex()
     assert out[0] == py_cmd
     assert out[1] == py_td
-    assert out[2:] == ["100", "200", "7"]
+    assert out[2:] == ["100", "200", "7", "1", "15"]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 from collections.abc import Callable
@@ -24,6 +25,23 @@ from . import wire
 from .config import BusConfigError, add_bus_args, config_from_args, open_bus, shutdown_bus
 
 Loaded = TypeVar("Loaded")
+
+
+REALTIME_PRIORITY = 10          # SCHED_FIFO priority: above every normal process, far below the kernel's
+
+
+def realtime_scheduling() -> dict[str, Any]:
+    """A real-time node asks Linux for SCHED_FIFO (granted to root or with CAP_SYS_NICE); what was
+    in effect goes into its statistics. The loops sleep in `recv` between periods, so a FIFO
+    process takes the CPU only for its work."""
+    policy = "SCHED_OTHER"
+    why = None
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(REALTIME_PRIORITY))
+        policy = f"SCHED_FIFO {REALTIME_PRIORITY}"
+    except (OSError, AttributeError) as exc:       # AttributeError: not Linux
+        why = f"SCHED_FIFO refused: {exc}"
+    return {"policy": policy, "refused": why, "cpus": sorted(os.sched_getaffinity(0))}
 
 
 def node_parser(prog: str, description: str, clock_help: str) -> argparse.ArgumentParser:
@@ -58,6 +76,7 @@ def node_main(prog: str, parser: argparse.ArgumentParser,
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
     signal.signal(signal.SIGTERM, raise_interrupt)
+    scheduler = realtime_scheduling() if args.clock == "realtime" else None
     bus = None
     stats: dict[str, Any] = {}
     code = 1                     # until the run returns: a bug propagates with its traceback
@@ -80,7 +99,8 @@ def node_main(prog: str, parser: argparse.ArgumentParser,
             # The top-level packages this process loaded: what it really depends on at run time.
             packages = sorted({name.partition(".")[0] for name in sys.modules if not name.startswith("_")})
             try:
-                write_atomic(args.stats, json.dumps({**stats, "exit_code": code, "packages": packages}))
+                write_atomic(args.stats, json.dumps({**stats, "exit_code": code, "packages": packages,
+                                                     "scheduler": scheduler}))
             except OSError as exc:
                 print(f"{prog}: error: cannot write --stats: {exc}", file=sys.stderr)
                 code = code or 1

@@ -19,6 +19,9 @@ from . import wire
 BUS_GONE = (can.CanError, OSError, WebsocketClosed)
 
 
+SPIN_S = 0.0003     # real time: the last 0.3 ms before a period's deadline are spun, not slept
+
+
 class BusShell:
     role = "process"            # in messages: "this plant runs lockstep"
     status_message = ""         # the heartbeat's message name
@@ -137,6 +140,20 @@ class BusShell:
         got = None if msg is None else self.handle(msg)
         self.guards()
         return got
+
+    def wait_until(self, deadline: float) -> None:
+        """Handle frames until `deadline` (time.monotonic), or a stop: asleep in `recv`, then
+        spinning over the last SPIN_S, since a sleep wakes late by the scheduler's latency and a
+        spin does not."""
+        while not self._stop:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return
+            if remaining < SPIN_S:
+                while time.monotonic() < deadline:
+                    pass
+                return
+            self.poll(remaining - SPIN_S)
 
     def drain(self) -> None:
         """Handle every frame already received, without waiting (bad frames included: they are
