@@ -15,6 +15,7 @@ from typing import Any
 from firmware import node as firmware_node
 from plant_emulator import node as plant_node
 
+from .bound import energy_bound
 from .bus import wire
 from .bus.config import BusConfig, add_bus_args, config_from_args
 from .bus.node import raise_interrupt
@@ -173,8 +174,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
                     results[name] = res
                     b.update(1)
         results = {name: results[name] for name in scenarios}      # in the presets' order
-        rows = table_rows({name: r.record.metrics() for name, r in results.items()})
+        bound = energy_bound(next(iter(scenarios.values())))
+        rows = table_rows({name: r.record.metrics() for name, r in results.items()}, bound)
         for r in rows:
+            if r["label"] not in results:
+                continue                   # the bound's row
             h = results[r["label"]].hil
             r.update({"hil_clock": h["clock"], "hil_frames": h["frames_total"], "hil_lost": h["lost_total"],
                       "hil_speed_vs_realtime": h["speed_vs_realtime"]})
@@ -186,7 +190,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             "compare.md": partial(write_text, text=md),
             "compare.json": partial(write_json, doc={"rows": rows, "clock": args.clock})}
         if args.figures:
-            files["overlay.png"] = partial(plot_overlay, {k: r.record for k, r in results.items()})
+            files["overlay.png"] = partial(plot_overlay, {k: r.record for k, r in results.items()}, bound=bound)
         for name, res in results.items():
             files.update(result_files(res, args.figures, prefix=f"{name}/"))
         write_outputs(Path(args.out), files)

@@ -7,6 +7,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+from .bound import energy_bound
 from .errors import InputError
 from .figures import plot_overlay, plot_run
 from .files import Writer, check_output_folder, write_outputs
@@ -110,13 +111,14 @@ def cmd_compare(args: argparse.Namespace) -> int:
             records[name] = run_offline(scenario_from_args(args, preset=name))
             say(f"  {summary_line(records[name])}")
             b.update(1)
-    rows = table_rows({name: rec.metrics() for name, rec in records.items()})
+    bound = energy_bound(scenario_from_args(args, preset=TABLE_ROWS[0]))
+    rows = table_rows({name: rec.metrics() for name, rec in records.items()}, bound)
     md = markdown(rows, f"Offline runs on {args.terrain}, seed {args.seed}")
     files: dict[str, Writer] = {
         "compare.md": partial(write_text, text=md),
         "compare.json": partial(write_json, doc={"rows": rows})}
     if args.figures:
-        files["overlay.png"] = partial(plot_overlay, records)
+        files["overlay.png"] = partial(plot_overlay, records, bound=bound)
     for label, rec in records.items():
         files.update({f"{label}/{name}": w for name, w in run_files(rec, args.figures).items()})
     write_outputs(Path(args.out), files)

@@ -85,7 +85,7 @@ def check_output_folder(out_dir: str | Path) -> None:
 
 
 # A folder holding one of these at its top was written by x80hil: --out may replace it whole.
-OUTPUT_MARKERS = ("run.json", "compare.json", "deploy.json", "plant.json")
+OUTPUT_MARKERS = ("run.json", "compare.json", "deploy.json", "plant.json", "optimum.json", "faults.json")
 
 
 def _missing_parents(out: Path) -> list[Path]:

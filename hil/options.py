@@ -6,6 +6,7 @@ import argparse
 from typing import Any
 
 from plant_emulator.params import ParamsError, parse_overrides
+from plant_emulator.terrain import shipped_names
 
 from .controllers import CONTROLLERS
 from .errors import InputError
@@ -23,7 +24,8 @@ def add_run_choice(p: argparse.ArgumentParser) -> None:
 
 
 def add_scenario_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--terrain", default="ditch", help="built-in terrain name (ditch) or a JSON terrain file")
+    p.add_argument("--terrain", default="ditch",
+                   help=f"a shipped terrain ({', '.join(shipped_names())}) or a JSON terrain file")
     p.add_argument("--params", default=None,
                    help="robot parameter file (none: the built-in X80 set; x80hil params lists it)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from plant_emulator.observe import to_finish
+
 SHARED_COLUMNS = ("t", "s", "v", "alpha_deg", "xi")
 MOTOR_COLUMNS = ("v_a", "t_mech", "i_a", "omega", "p_in", "p_out", "e_a", "t_em")
 CSV_COLUMNS = ("t", "motor", "s", "v", "alpha_deg", "v_a", "t_mech", "i_a", "omega", "p_in",
@@ -71,24 +73,20 @@ class RunRecord:
         length = m["terrain_length_m"]
         # s is sampled at the start of each period; the final position is the record's last s
         # advanced by the last period, which the runner passes as distance_m.
-        s_all = np.append(s, m["final_s_m"])
-        t_all = np.append(t, t[-1] + ts if n else 0.0)
-        over = np.nonzero(s_all >= length)[0]
-        crossing = None
-        if over.size:
-            k = int(over[0])
-            if k == 0:
-                crossing = 0.0
-            else:   # interpolate between the samples either side of the finish line
-                frac = (length - s_all[k - 1]) / (s_all[k] - s_all[k - 1])
-                crossing = float(t_all[k - 1] + frac * ts)
+        drawn = np.maximum(self.motor["p_in"], 0.0).sum(axis=1)
+        crossing, energy_to_finish = to_finish(s, m["final_s_m"], p_total * ts, length, ts, t)
+        _, drawn_to_finish = to_finish(s, m["final_s_m"], drawn * ts, length, ts, t)
         energy = float(p_total.sum() * ts)
         return {
             "crossed": crossing is not None,
             "crossing_time_s": crossing,
             "distance_m": float(m["final_s_m"]),
             "energy_j": energy,
-            "energy_drawn_j": float(np.maximum(self.motor["p_in"], 0.0).sum() * ts),
+            "energy_drawn_j": float(drawn.sum() * ts),
+            # From the start to the finish line (None: not crossed); energy_j counts the whole
+            # window, in which a robot that arrived early drives on.
+            "energy_to_finish_j": energy_to_finish if crossing is not None else None,
+            "energy_drawn_to_finish_j": drawn_to_finish if crossing is not None else None,
             "avg_power_w": energy / (n * ts),
             "peak_power_w": float(p_total.max()),
             "speed_rms_error_mps": float(np.sqrt(np.mean((v - m["speed_ref_mps"]) ** 2))),

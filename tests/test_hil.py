@@ -571,7 +571,8 @@ def test_demo_prints_the_table_of_every_controller(tmp_path):
         for name in ("run.json", "timeseries.csv", "hil.json", "hil.blf"):
             assert (out / label / name).is_file()
     rows = json.loads((out / "compare.json").read_text())["rows"]
-    for row in rows:       # lockstep over the bus = offline
+    assert rows[-1]["label"] == "bound" and "error" in rows[-1]["bound"]    # no policy crosses in 1 s
+    for row in rows[:-1]:  # lockstep over the bus = offline
         assert row["energy_j"] == pytest.approx(row["offline_energy_j"], rel=1e-6)
         assert row["crossed"] == row["offline_crossed"]
     assert (out / "compare.md").is_file() and not list(out.rglob("*.png"))   # --no-figures

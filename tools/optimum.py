@@ -41,6 +41,7 @@ from scipy.integrate import solve_ivp
 
 from hil.errors import InputError
 from plant_emulator.model import Plant
+from plant_emulator.observe import to_finish
 from plant_emulator.params import RobotParams, params_from_values
 from plant_emulator.terrain import Terrain
 
@@ -520,23 +521,6 @@ def _collocate(drive: Drive, limits: Limits, objective: str, intervals: int, gue
 
 
 # -- the check in the fixed-step plant -------------------------------------------------------------
-
-def to_finish(s: np.ndarray, s_final: float, per_period: np.ndarray, length: float,
-              ts: float) -> tuple[float | None, float]:
-    """(crossing time, the sum of per_period up to it) of a run sampled at the start of each
-    period (s, and s_final after the last): the crossing is interpolated within its period as
-    the run record's crossing time is (hil/record.py), and that period's share counted pro rata.
-    Not crossed: (None, the whole sum)."""
-    s_all = np.append(np.asarray(s, dtype=float), s_final)
-    over = np.nonzero(s_all >= length)[0]
-    if not over.size:
-        return None, float(np.sum(per_period))
-    k = int(over[0])
-    if k == 0:
-        return 0.0, 0.0
-    frac = (length - s_all[k - 1]) / (s_all[k] - s_all[k - 1])
-    return float((k - 1 + frac) * ts), float(np.sum(per_period[:k - 1]) + frac * per_period[k - 1])
-
 
 @dataclass(frozen=True)
 class Simulation:
