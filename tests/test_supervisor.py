@@ -4,8 +4,10 @@ so in run.json, the summary line, the heartbeat and the exit code."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,6 +29,7 @@ from hil.scenario import make_scenario, preset_scenario
 LIMITS = SupervisorLimits(overcurrent_adc=3890, overcurrent_periods=3, stall_fraction=0.25, stall_speed=0.2,
                           stall_periods=25, runaway_speed=18.0, innovation_counts=4.0, innovation_amps=0.035)
 LIMIT_Q = to_q(12.0)
+C_DIR = Path(__file__).parent / "c"
 
 
 def feed(sup, periods, motor=0, speed=4.0, command=6.0, adc=500, innov_p=0.0, innov_i=0.0):
@@ -185,3 +188,45 @@ def test_a_supervisor_fault_reaches_the_heartbeat_and_the_hil_record(bus_server,
     assert fault["errors"] == ["ErrStall"] and fault["step_index"] == off.meta["faults"][0]["period"]
     assert np.array_equal(res.record.motor["v_a"], off.motor["v_a"])
     assert res.record.metrics()["energy_j"] == pytest.approx(off.metrics()["energy_j"], rel=1e-6)
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc not installed")
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_the_supervisor_transcribes_to_c_bit_for_bit(seed, tmp_path):
+    """tests/c/supervisor_step.c against Supervisor.check on sequences that cross every limit
+    at random moments (and sit just under them the rest of the time)."""
+    exe = tmp_path / "supervisor"
+    subprocess.run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-O2", str(C_DIR / "supervisor_step.c"),
+                    "-o", str(exe)], check=True, capture_output=True, text=True)
+    rng = np.random.default_rng(seed)
+    sup = Supervisor(LIMITS, LIMIT_Q)
+    calls, py = [], []
+    for k in range(3000):
+        m = k % 2
+        phase = (k // 200) % 5               # a different condition near its limit in each stretch
+        speed = to_q(float(rng.normal(0.1 if phase == 1 else 4.0, 0.3 if phase == 1 else 8.0)))
+        command = to_q(float(rng.uniform(6.0, 12.0) if phase == 1 else rng.uniform(-12.0, 12.0)))
+        adc = int(rng.integers(3800, 4096)) if phase == 0 else int(rng.integers(0, 4096))
+        ep = to_q(float(rng.normal(0.0, 6.0 if phase == 3 else 1.0)))
+        ei = to_q(float(rng.normal(0.0, 0.06 if phase == 4 else 0.01)))
+        calls.append((m, speed, command, adc, ep, ei))
+        py.append(sup.check(m, speed, command, adc, ep, ei))
+        if k % 600 == 599:
+            sup = Supervisor(LIMITS, LIMIT_Q)   # start again: every check gets its chance to latch
+            calls.append(None)
+    # the C program has no reset: run it once per stretch between resets
+    c_out, chunk = [], []
+    for call in [*calls, None]:
+        if call is not None:
+            chunk.append(call)
+            continue
+        if not chunk:
+            continue
+        head = [sup.limits.overcurrent_adc, sup.limits.overcurrent_periods, sup.stall_q, sup.stall_speed_q,
+                sup.limits.stall_periods, sup.runaway_q, sup.innov_p_limit_q, sup.innov_i_limit_q, len(chunk)]
+        text = " ".join(map(str, head)) + "\n" + "\n".join(" ".join(map(str, c)) for c in chunk) + "\n"
+        out = subprocess.run([str(exe)], input=text, capture_output=True, text=True, check=True)
+        c_out += [int(x) for x in out.stdout.split()]
+        chunk = []
+    assert c_out == py
+    assert {b for bits in py for b in (1, 2, 4, 8) if bits & b} == {1, 2, 4, 8}    # every check latched
