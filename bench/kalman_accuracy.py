@@ -1,6 +1,7 @@
 """Accuracy and cost of the fixed-point Kalman filter on a seeded 14 s ditch run.
 
     python bench/kalman_accuracy.py [--seed 0] [--drive pid|voltage] [--feedback raw|kalman]
+    python bench/kalman_accuracy.py --drive dmc-current [--preset dmc-current-momentum] [--seed 0]
 
 The plant emulator (Plant + Sensors) crosses the ditch under the paper's PID (on the raw encoder
 speed by default, as the firmware does today; --feedback kalman closes it on the filtered speed)
@@ -12,6 +13,13 @@ the raw encoder-difference odometry and the Kalman filter see the same readings.
     estimate, and the raw ADC reading (a magnitude: what the firmware has without the filter);
   * time per update call, Kalman and encoder difference, timed call by call in the same run
     (median, with the timer's own overhead subtracted), and their ratio.
+
+--drive dmc-current runs a current-mode preset (dmc-current, or --preset dmc-current-momentum)
+through the offline runner twice, closed on the current-drive filter (KalmanCurrentQ16) and on
+the count difference (--estimator difference, as before the filter took current-mode drives):
+speed RMS error of each estimator against the plant's truth (the filter's loop also runs a
+count difference on the same readings), the supervisor's peak running innovations, and each
+run's energy over the window and to the finish line.
 """
 from __future__ import annotations
 
@@ -39,13 +47,62 @@ def rms(values) -> float:
     return math.sqrt(sum(v * v for v in values) / len(values))
 
 
+def current_run(preset: str, seed: int, estimator: str) -> None:
+    """One run of a current-mode preset closed on `estimator`; prints its errors and energy."""
+    from hil.offline import run_offline
+    from hil.scenario import preset_scenario
+
+    sc = preset_scenario(preset, seed=seed, estimator=estimator)
+    p = sc.params
+    odo = EncoderOdometry(p.encoder_counts_per_rev, p.encoder_modulus, sc.ts)
+    err_est: list[float] = []
+    err_raw: list[float] = []
+    peak = [0, 0]
+
+    def step(k, core, plant, counts, adc):
+        truth = plant.x[W_L] / p.gear_ratio
+        raw = from_q(odo.update(counts[0]))
+        out = core.step(counts, adc)
+        if k > 0:
+            err_est.append(from_q(core.speed_q[0]) - truth)
+            err_raw.append(raw - truth)
+        if core.kalman is not None:
+            peak[0] = max(peak[0], *core.supervisor.innov_p)
+            peak[1] = max(peak[1], *core.supervisor.innov_i)
+        return out
+    rec = run_offline(sc, step=step)
+    m = rec.metrics()
+    line = f"  closed on {estimator:10s}: its speed {rms(err_est):.4f} (max {max(map(abs, err_est)):.3f})"
+    if estimator == "kalman":
+        line += (f", count difference on the same readings {rms(err_raw):.4f}, ratio "
+                 f"{rms(err_raw) / rms(err_est):.2f}; supervisor peaks {from_q(peak[0]):.3f} counts, "
+                 f"{from_q(peak[1]):.4f} A")
+    print(line)
+    finish = m.get("energy_to_finish_j")
+    print(f"    energy {m['energy_j']:.3f} J over {sc.duration:g} s"
+          + (f", {finish:.3f} J to the finish line" if isinstance(finish, float) else "")
+          + f"; crossed {m['crossed']}, faults {rec.meta['faults'] or 'none'}")
+
+
+def current_drive(preset: str, seed: int) -> None:
+    """The current-mode preset closed on the filter and on the count difference."""
+    print(f"{preset} on the ditch, seed {seed}: speed RMS error against the plant (rad/s, left motor)")
+    for estimator in ("kalman", "difference"):
+        current_run(preset, seed, estimator)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--drive", choices=("pid", "voltage"), default="pid")
+    ap.add_argument("--drive", choices=("pid", "voltage", "dmc-current"), default="pid")
+    ap.add_argument("--preset", choices=("dmc-current", "dmc-current-momentum"), default="dmc-current",
+                    help="with --drive dmc-current")
     ap.add_argument("--feedback", choices=("raw", "kalman"), default="raw",
                     help="speed the PID acts on (with --drive pid)")
     args = ap.parse_args()
+    if args.drive == "dmc-current":
+        current_drive(args.preset, args.seed)
+        return
 
     params = load_params()
     des = design(params, TS)

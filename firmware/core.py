@@ -8,10 +8,12 @@ rad/s) and the signed armature current (Q16 A); then the controller computes the
 in voltage mode, Q16 A in current mode).
 
 Estimators: the Kalman filter (firmware/kalman.py, constants from tools/kalman_design.py) when
-the config carries its constants and the drive is voltage-commanded (its model takes the applied
-voltage as input); otherwise the count difference per period, with the ADC's magnitude signed like
-the previous command (right for a current-commanded drive, whose inner loop tracks the command's
-sign; wrong for a voltage drive while it regenerates, which is one reason the filter is the default).
+the config carries its constants, of the model for the drive's mode: the applied voltage as its
+input for a voltage-commanded drive, the measured current (signed by the command the inner loop
+tracks) for a current-commanded one; otherwise the count difference per period, with the ADC's
+magnitude signed like the previous command (right for a current-commanded drive, whose inner
+loop tracks the command's sign, except where it saturates; wrong for a voltage drive while it
+regenerates, which is one reason the filter is the default).
 
 Integer arithmetic with C semantics throughout (firmware/fixedpoint.py: `div_trunc`,
 `wrap_counter`), so the step transcribes line for line to C.
@@ -21,7 +23,7 @@ from __future__ import annotations
 from .config import MAX_PERIODS, MODE_VOLTAGE, Controller, FirmwareConfig
 from .encoder import EncoderOdometry, counter_delta
 from .fixedpoint import clamp, div_trunc, floor_q, to_q, wrap_counter
-from .kalman import KalmanQ16
+from .kalman import KalmanCurrentQ16, KalmanQ16, make_filter
 from .supervisor import Supervisor
 
 
@@ -32,10 +34,15 @@ class FirmwareCore:
         self.config = config
         self.controller = controller
         self.mode = controller.mode
-        self.kalman: tuple[KalmanQ16, KalmanQ16] | None = None
+        self.kalman: tuple[KalmanQ16 | KalmanCurrentQ16, KalmanQ16 | KalmanCurrentQ16] | None = None
         self.odometry: tuple[EncoderOdometry, EncoderOdometry] | None = None
-        if config.kalman is not None and self.mode == MODE_VOLTAGE:
-            self.kalman = (KalmanQ16(config.kalman, ts=config.ts), KalmanQ16(config.kalman, ts=config.ts))
+        if config.kalman is not None:
+            model = "voltage" if self.mode == MODE_VOLTAGE else "current"
+            if config.kalman.get("model") != model:
+                raise ValueError(f"the Kalman constants are for the {config.kalman.get('model')!r} "
+                                 f"model; this controller commands the {model}")
+            # The third argument of each update is then the setpoint the drive ran on: V or A.
+            self.kalman = (make_filter(config.kalman, ts=config.ts), make_filter(config.kalman, ts=config.ts))
         else:
             self.odometry = (EncoderOdometry(config.counts_per_rev, config.encoder_modulus, config.ts),
                              EncoderOdometry(config.counts_per_rev, config.encoder_modulus, config.ts))
@@ -74,7 +81,7 @@ class FirmwareCore:
                 for kf in self.kalman:
                     kf.reset()
                 periods = 1
-            for m in (0, 1):   # command_q still holds the voltage applied since the last step
+            for m in (0, 1):   # command_q still holds the setpoint applied since the last step
                 kf = self.kalman[m]
                 if periods > 1 and kf.last is not None:
                     # The lost periods: the counter's advance shared out evenly, the same ADC

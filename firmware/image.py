@@ -36,7 +36,8 @@ IMAGE_FORMAT = "x80hil-firmware-image-1"
 CONFIG_FORMAT = "x80hil-firmware-config-1"
 TERRAIN_MAP_FORMAT = "x80hil-terrain-map-1"
 GAINS_FORMAT, GAINS_VERSION = "x80hil-dmc-gains", 1
-KALMAN_FORMAT = "x80hil-kalman-2"
+KALMAN_FORMAT = "x80hil-kalman-3"       # -3: "model" says voltage or current drive
+KALMAN_OLD_FORMATS = ("x80hil-kalman-2",)  # voltage-only, no "model": refused, with a reason
 MANIFEST = "manifest.json"
 PARTS = ("config", "gains", "terrain_map", "kalman")
 # The scalar FirmwareConfig fields config.json carries (the tables travel in their own files).
@@ -232,9 +233,32 @@ def config_from_documents(docs: Mapping[str, Any], source: str = "<image>") -> F
         tables["terrain_ends_counts"] = tuple(int(e) for e in tm["ends_counts"])
         tables["terrain_torque"] = tuple(float(t) for t in tm["torque_nm"])
     if "kalman" in docs:
-        tables["kalman"] = _part(docs, "kalman", KALMAN_FORMAT, "x80hil Kalman constants", params_sha, source)
+        tables["kalman"] = _check_kalman(docs, cfg, params_sha, source)
     return FirmwareConfig(**{key: cfg[key] for key in CONFIG_FIELDS},
                           supervisor=_supervisor_limits(cfg.get("supervisor"), source), **tables)
+
+
+def _check_kalman(docs: Mapping[str, Any], cfg: dict[str, Any], params_sha: str, source: str) -> dict[str, Any]:
+    """kalman.json: the current format, made for these parameters, of a model the drive runs
+    (the gain table's, when there is one: a DMC's table says whether it commands voltage or
+    current) and, for the current model, for the inner loop's voltage limit the config sets."""
+    doc = docs["kalman"]
+    name = f"{source}/kalman.json"
+    if isinstance(doc, dict) and doc.get("format") in KALMAN_OLD_FORMATS:
+        raise ImageError(f"{name}: format {doc['format']!r} predates the current-drive model (the "
+                         f"firmware reads {KALMAN_FORMAT!r}); make the image again")
+    doc = _part(docs, "kalman", KALMAN_FORMAT, "x80hil Kalman constants", params_sha, source)
+    model = doc.get("model")
+    if model not in ("voltage", "current"):
+        raise ImageError(f"{name}: unknown model {model!r} (voltage or current)")
+    gains = docs.get("gains")
+    if isinstance(gains, dict) and gains.get("model") != model:
+        raise ImageError(f"{name}: the {model} model's constants, but the gain table commands "
+                         f"the {gains.get('model')}")
+    if model == "current" and doc.get("voltage_limit") != cfg["voltage_limit"]:
+        raise ImageError(f"{name}: designed for an inner-loop limit of {doc.get('voltage_limit')!r} V, "
+                         f"the config's is {cfg['voltage_limit']!r} V")
+    return doc
 
 
 def _supervisor_limits(doc: object, source: str) -> SupervisorLimits | None:

@@ -16,6 +16,7 @@ from plant_emulator.params import RobotParams
 from plant_emulator.setup import PlantSetup, setup_document
 from tools.gains import check_table, make_table, settings_from_options, terrain_map
 from tools.kalman_design import design as design_kalman
+from tools.kalman_design import design_current as design_kalman_current
 
 from .files import write_outputs
 from .record import write_bytes
@@ -26,8 +27,13 @@ PLANT_SETUP = "plant.json"
 
 
 @lru_cache(maxsize=8)
-def kalman_constants(params: RobotParams, ts: float, command_delay: float = 0.0) -> dict[str, Any]:
-    """The filter's fixed-point constants for these parameters (designed once per set)."""
+def kalman_constants(params: RobotParams, ts: float, command_delay: float = 0.0, model: str = "voltage",
+                     voltage_limit: float | None = None) -> dict[str, Any]:
+    """The filter's fixed-point constants for these parameters (designed once per set): the
+    voltage-commanded drive's model, or ("current") the current-commanded drive's, whose inner
+    loop is limited to `voltage_limit`."""
+    if model == "current":
+        return design_kalman_current(params, ts, voltage_limit=voltage_limit, command_delay=command_delay).constants
     return design_kalman(params, ts, command_delay=command_delay).constants
 
 
@@ -49,7 +55,9 @@ def firmware_documents(sc: Scenario) -> dict[str, dict[str, Any]]:
         docs["gains"] = check_table(make_table(p, settings_from_options(sc.controller, sc.ts, options)), p)
         docs["terrain_map"] = terrain_map(p, sc.terrain)
     if sc.estimator == "kalman":
-        docs["kalman"] = kalman_constants(p, sc.ts, sc.command_delay)
+        model = docs["gains"]["model"] if "gains" in docs else "voltage"   # the table's model: the drive's mode
+        docs["kalman"] = kalman_constants(p, sc.ts, sc.command_delay, model,
+                                          sc.voltage_limit if model == "current" else None)
     return docs
 
 
