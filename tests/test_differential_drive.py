@@ -200,7 +200,10 @@ def test_straight_runs_keep_their_results(controller, overrides, energy_j, final
         assert counts[0] == counts[1]
         return fw.step(counts, adc)
 
-    rec = run_offline(make_scenario(controller, seed=0, overrides=overrides), step=spy)
+    # dmc-current's pin predates its Kalman filter (it ran on the count difference then, and
+    # still does here): the rigid model's figures are what this test keeps.
+    extra = {"estimator": "difference"} if controller == "dmc-current" else {}
+    rec = run_offline(make_scenario(controller, seed=0, overrides=overrides, **extra), step=spy)
     assert rec.metrics()["energy_j"] == pytest.approx(energy_j, rel=1e-9)
     assert rec.meta["final_s_m"] == pytest.approx(final_s_m, rel=1e-9)
     assert set(headings) == {0.0}
