@@ -96,29 +96,38 @@ def _check_header(constants: object, model: str, ts: float | None) -> None:
                          f"the loop runs at {ts!r} s")
 
 
+def _check_constants(constants: object, model: str, ts: float | None, ints: tuple[str, ...],
+                     keys: tuple[str, ...]) -> dict[str, int]:
+    """The checks both filters make of their constants; returns the Q24 coefficients."""
+    _check_header(constants, model, ts)
+    assert isinstance(constants, dict)
+    for key in ints:
+        v = constants.get(key)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ValueError(f"Kalman constants: {key!r} must be an integer, got {v!r}")
+    if (constants["q_coef"], constants["q_signal"], constants["q_adc"]) != (24, 16, 32):
+        raise ValueError("Kalman constants: unsupported Q formats (expected Q24 coefficients, "
+                         "Q16 signals, Q32 ADC scale)")
+    coef = constants.get("coef_q24")
+    if not isinstance(coef, dict):
+        raise ValueError("Kalman constants: 'coef_q24' missing")
+    for key in keys:
+        v = coef.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or not INT32_MIN <= v <= INT32_MAX:
+            raise ValueError(f"Kalman constants: coefficient {key!r} must be an int32, got {v!r}")
+    modulus = constants["encoder_modulus"]
+    if modulus < 256 or modulus & (modulus - 1):
+        raise ValueError(f"Kalman constants: encoder_modulus {modulus} must be a power of two >= 256")
+    return coef
+
+
 class KalmanQ16:
     """One motor's filter. `constants` is the dict `tools.kalman_design.design(...).constants`
     (or its JSON file, loaded); with `ts` given, the design's period must match it."""
 
     def __init__(self, constants: dict[str, Any], ts: float | None = None):
-        _check_header(constants, "voltage", ts)
-        for key in _INTS:
-            v = constants.get(key)
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise ValueError(f"Kalman constants: {key!r} must be an integer, got {v!r}")
-        if (constants["q_coef"], constants["q_signal"], constants["q_adc"]) != (24, 16, 32):
-            raise ValueError("Kalman constants: unsupported Q formats (expected Q24 coefficients, "
-                             "Q16 signals, Q32 ADC scale)")
-        coef = constants.get("coef_q24")
-        if not isinstance(coef, dict):
-            raise ValueError("Kalman constants: 'coef_q24' missing")
-        for key in _KEYS:
-            v = coef.get(key)
-            if isinstance(v, bool) or not isinstance(v, int) or not INT32_MIN <= v <= INT32_MAX:
-                raise ValueError(f"Kalman constants: coefficient {key!r} must be an int32, got {v!r}")
+        coef = _check_constants(constants, "voltage", ts, _INTS, _KEYS)
         modulus = constants["encoder_modulus"]
-        if modulus < 256 or modulus & (modulus - 1):
-            raise ValueError(f"Kalman constants: encoder_modulus {modulus} must be a power of two >= 256")
         self.modulus = modulus
         self.full_scale = constants["adc_full_scale"]
         self.apc = constants["amps_per_count_q32"]
@@ -306,24 +315,8 @@ class KalmanCurrentQ16:
     saturated."""
 
     def __init__(self, constants: dict[str, Any], ts: float | None = None):
-        _check_header(constants, "current", ts)
-        for key in _CURRENT_INTS:
-            v = constants.get(key)
-            if isinstance(v, bool) or not isinstance(v, int):
-                raise ValueError(f"Kalman constants: {key!r} must be an integer, got {v!r}")
-        if (constants["q_coef"], constants["q_signal"], constants["q_adc"]) != (24, 16, 32):
-            raise ValueError("Kalman constants: unsupported Q formats (expected Q24 coefficients, "
-                             "Q16 signals, Q32 ADC scale)")
-        coef = constants.get("coef_q24")
-        if not isinstance(coef, dict):
-            raise ValueError("Kalman constants: 'coef_q24' missing")
-        for key in _CURRENT_KEYS:
-            v = coef.get(key)
-            if isinstance(v, bool) or not isinstance(v, int) or not INT32_MIN <= v <= INT32_MAX:
-                raise ValueError(f"Kalman constants: coefficient {key!r} must be an int32, got {v!r}")
+        coef = _check_constants(constants, "current", ts, _CURRENT_INTS, _CURRENT_KEYS)
         modulus = constants["encoder_modulus"]
-        if modulus < 256 or modulus & (modulus - 1):
-            raise ValueError(f"Kalman constants: encoder_modulus {modulus} must be a power of two >= 256")
         if constants["drive_limit_q16"] <= 0 or not 0 <= coef["lag"] < 1 << 24:
             raise ValueError("Kalman constants: drive_limit_q16 must be > 0 and the lag in [0, 1)")
         if constants["step_gate_q16"] <= 0 or not 0 <= constants["step_hold"] <= 1000:

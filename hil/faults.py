@@ -35,11 +35,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import can
-
 from .bus import wire
 from .bus.server import BusServer, stop_process
 from .errors import RunFailed
+from .logdecode import log_frames
 from .runner import Child, HilOptions, run_hil
 from .scenario import make_scenario
 
@@ -192,32 +191,30 @@ def _log_events(log: Path) -> tuple[list[tuple[int, str]], dict[int, tuple[float
     coasting = late = False
     if not log.exists():
         return events, truth, frames
-    with can.LogReader(str(log)) as reader:
-        for msg in reader:
-            frames[wire.id_key(msg.arbitration_id)] += 1
-            try:
-                name, sig = wire.decode(msg)
-            except wire.WireError as exc:
-                events.append((period, f"runner refused a frame ({str(exc).split(':')[0]})"))
-                continue
-            if name == "TruthIndex" and not sig["Final"]:
-                period = sig["StepIndex"]
-                coasting, late = bool(sig["Coasting"]), bool(sig["LateCommand"])
-                if late:
-                    events.append((period, LATE))
-                if coasting:
-                    events.append((period, "plant: coasting (watchdog)"))
-            elif name == "TruthVoltage":
-                truth[period] = (sig["Left"], sig["Right"], coasting)
-            elif name in ("PlantStatus", "FirmwareStatus"):
-                # A status frame comes before the truth of the period it was sent in.
-                who = "plant" if name == "PlantStatus" else "firmware"
-                errs = [k for k, v in sig.items() if k.startswith("Err") and v]
-                if errs:
-                    timing = all(e in TIMING_ERRORS for e in errs)
-                    events.append((period + 1, LATE if timing else f"{who}: {', '.join(errs)}"))
-                elif name == "FirmwareStatus" and sig["State"] == wire.FW_FAULT:
-                    events.append((period + 1, "firmware: FAULT"))
+    for msg, decoded in log_frames(log):
+        frames[wire.id_key(msg.arbitration_id)] += 1
+        if isinstance(decoded, str):
+            events.append((period, f"runner refused a frame ({decoded})"))
+            continue
+        name, sig = decoded
+        if name == "TruthIndex" and not sig["Final"]:
+            period = sig["StepIndex"]
+            coasting, late = bool(sig["Coasting"]), bool(sig["LateCommand"])
+            if late:
+                events.append((period, LATE))
+            if coasting:
+                events.append((period, "plant: coasting (watchdog)"))
+        elif name == "TruthVoltage":
+            truth[period] = (sig["Left"], sig["Right"], coasting)
+        elif name in ("PlantStatus", "FirmwareStatus"):
+            # A status frame comes before the truth of the period it was sent in.
+            who = "plant" if name == "PlantStatus" else "firmware"
+            errs = [k for k, v in sig.items() if k.startswith("Err") and v]
+            if errs:
+                timing = all(e in TIMING_ERRORS for e in errs)
+                events.append((period + 1, LATE if timing else f"{who}: {', '.join(errs)}"))
+            elif name == "FirmwareStatus" and sig["State"] == wire.FW_FAULT:
+                events.append((period + 1, "firmware: FAULT"))
     return events, truth, frames
 
 

@@ -5,7 +5,7 @@ Also the statistics summaries of the two processes."""
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +49,17 @@ def sequence_stats(values: list[int], modulus: int) -> dict[str, int]:
     return {"lost": lost, "out_of_order": ooo, "duplicates": dup}
 
 
+def log_frames(path: Path) -> Iterator[tuple[can.Message, tuple[str, dict[str, Any]] | str]]:
+    """Every frame of a log with what it decodes to through the DBC, or, for one that does not,
+    the reason's first word (the message name, or "unknown frame id ...")."""
+    with can.LogReader(str(path)) as reader:
+        for msg in reader:
+            try:
+                yield msg, wire.decode(msg)
+            except wire.WireError as exc:
+                yield msg, str(exc).split(":")[0]
+
+
 def read_log(path: Path) -> tuple[dict[str, int], dict[str, list[int]], list[dict[str, Any]],
                                   dict[str, int], list[float], dict[str, int]]:
     """(frames per message, sequence numbers per message, truth groups, bad frames, Step frame
@@ -61,26 +72,24 @@ def read_log(path: Path) -> tuple[dict[str, int], dict[str, list[int]], list[dic
     current: dict[str, Any] | None = None
     bad: Counter[str] = Counter()
     truth_fields = wire.TRUTH_VALUES
-    with can.LogReader(str(path)) as reader:
-        for msg in reader:
-            by_id[wire.id_key(msg.arbitration_id)] += 1
-            try:
-                name, sig = wire.decode(msg)
-            except wire.WireError as exc:
-                bad[str(exc).split(":")[0]] += 1
-                continue
-            frames[name] += 1
-            if name in SEQUENCE:
-                seqs[name].append(sig[SEQUENCE[name][0]])
-            if name == "Step":
-                step_times.append(msg.timestamp)
-            if name == "TruthIndex":
-                current = {"k": sig["StepIndex"], "final": bool(sig["Final"]),
-                           "late": bool(sig["LateCommand"]), "coasting": bool(sig["Coasting"])}
-                groups.append(current)
-            if name in truth_fields and current is not None:
-                for signal_name, key in truth_fields[name]:
-                    current[key] = sig[signal_name]
+    for msg, decoded in log_frames(path):
+        by_id[wire.id_key(msg.arbitration_id)] += 1
+        if isinstance(decoded, str):
+            bad[decoded] += 1
+            continue
+        name, sig = decoded
+        frames[name] += 1
+        if name in SEQUENCE:
+            seqs[name].append(sig[SEQUENCE[name][0]])
+        if name == "Step":
+            step_times.append(msg.timestamp)
+        if name == "TruthIndex":
+            current = {"k": sig["StepIndex"], "final": bool(sig["Final"]),
+                       "late": bool(sig["LateCommand"]), "coasting": bool(sig["Coasting"])}
+            groups.append(current)
+        if name in truth_fields and current is not None:
+            for signal_name, key in truth_fields[name]:
+                current[key] = sig[signal_name]
     return dict(frames), seqs, groups, dict(bad), step_times, dict(by_id)
 
 

@@ -151,6 +151,32 @@ class KalmanDesign:
         return a
 
 
+def _check_rows(coef: dict[str, float], rows: dict[str, tuple[str, ...]]) -> None:
+    """Each row of products must fit the board's Q8.24 int64 accumulator with margin."""
+    for row, names in rows.items():
+        total = sum(abs(coef[k]) for k in names)
+        if not total < COEF_ROW_LIMIT:
+            raise DesignError(f"coefficients of the {row} sum to {total:.3g} >= {COEF_ROW_LIMIT}: "
+                             "they do not fit the Q8.24 int64 accumulator with margin")
+
+
+def _sensor_constants(p: RobotParams, ts: float, model: str) -> dict[str, Any]:
+    """What both filters' constants say of the format, the period and the sensors."""
+    return {
+        "format": FORMAT, "model": model,
+        "q_coef": Q_COEF, "q_signal": Q_SIG, "q_adc": Q_ADC,
+        "ts": ts,
+        "params_sha256": p.sha256,
+        "encoder_modulus": p.encoder_modulus,
+        "counts_per_rev": p.encoder_counts_per_rev,
+        "adc_full_scale": p.current_adc_full_scale,
+        "amps_per_count": 1.0 / p.current_adc_counts_per_amp,
+        "adc_offset_amps": p.current_adc_offset / p.current_adc_counts_per_amp,
+        "amps_per_count_q32": _q(1.0 / p.current_adc_counts_per_amp, Q_ADC),
+        "adc_offset_q32": _q(p.current_adc_offset / p.current_adc_counts_per_amp, Q_ADC),
+    }
+
+
 def design(params: RobotParams, ts: float = DEFAULT_TS, *, load_noise: float = DEFAULT_LOAD_NOISE,
            speed_noise: float = DEFAULT_SPEED_NOISE, encoder_var: float = ENCODER_QUANT_VAR,
            adc_noise_counts: float | None = None, sign_sigmas: float = DEFAULT_SIGN_SIGMAS,
@@ -250,23 +276,9 @@ def design(params: RobotParams, ts: float = DEFAULT_TS, *, load_noise: float = D
         coef[f"e{i}p"] = K_enc[i, 0]
     rows = {"dp": ("pw", "pd", "pu", "pv"), "w": ("ww", "wd", "wu", "wv"), "current": ("cu1", "cu2", "cp", "cw"),
             **{f"update {s}": (f"k{i}p", f"k{i}i") for i, s in enumerate(STATE_NAMES)}}
-    for row, names in rows.items():
-        total = sum(abs(coef[k]) for k in names)
-        if not total < COEF_ROW_LIMIT:
-            raise DesignError(f"coefficients of the {row} sum to {total:.3g} >= {COEF_ROW_LIMIT}: "
-                             "they do not fit the Q8.24 int64 accumulator with margin")
+    _check_rows(coef, rows)
     constants = {
-        "format": FORMAT, "model": "voltage",
-        "q_coef": Q_COEF, "q_signal": Q_SIG, "q_adc": Q_ADC,
-        "ts": ts,
-        "params_sha256": p.sha256,
-        "encoder_modulus": p.encoder_modulus,
-        "counts_per_rev": p.encoder_counts_per_rev,
-        "adc_full_scale": p.current_adc_full_scale,
-        "amps_per_count": 1.0 / p.current_adc_counts_per_amp,
-        "adc_offset_amps": p.current_adc_offset / p.current_adc_counts_per_amp,
-        "amps_per_count_q32": _q(1.0 / p.current_adc_counts_per_amp, Q_ADC),
-        "adc_offset_q32": _q(p.current_adc_offset / p.current_adc_counts_per_amp, Q_ADC),
+        **_sensor_constants(p, ts, "voltage"),
         "sign_threshold_q16": _q(sign_threshold, Q_SIG),
         "encoder_gate_q16": _q(encoder_gate, Q_SIG),
         "coef_q24": {k: _q(val, Q_COEF) for k, val in coef.items()},
@@ -438,23 +450,9 @@ def design_current(params: RobotParams, ts: float = DEFAULT_TS, *, voltage_limit
             "lag": lag, "bemf": bemf, "k0": K[0, 0], "k1": K[1, 0], "k2": K[2, 0],
             "f0": K_fast[0, 0], "f1": K_fast[1, 0], "f2": K_fast[2, 0]}
     rows = {"dp": ("pw", "pd", "pi"), "w": ("ww", "wd", "wi"), "mean speed's back-emf": ("bemf",)}
-    for row, names in rows.items():
-        total = sum(abs(coef[k]) for k in names)
-        if not total < COEF_ROW_LIMIT:
-            raise DesignError(f"coefficients of the {row} sum to {total:.3g} >= {COEF_ROW_LIMIT}: "
-                             "they do not fit the Q8.24 int64 accumulator with margin")
+    _check_rows(coef, rows)
     constants = {
-        "format": FORMAT, "model": "current",
-        "q_coef": Q_COEF, "q_signal": Q_SIG, "q_adc": Q_ADC,
-        "ts": ts,
-        "params_sha256": p.sha256,
-        "encoder_modulus": p.encoder_modulus,
-        "counts_per_rev": p.encoder_counts_per_rev,
-        "adc_full_scale": p.current_adc_full_scale,
-        "amps_per_count": 1.0 / p.current_adc_counts_per_amp,
-        "adc_offset_amps": p.current_adc_offset / p.current_adc_counts_per_amp,
-        "amps_per_count_q32": _q(1.0 / p.current_adc_counts_per_amp, Q_ADC),
-        "adc_offset_q32": _q(p.current_adc_offset / p.current_adc_counts_per_amp, Q_ADC),
+        **_sensor_constants(p, ts, "current"),
         "voltage_limit": v_lim,
         "drive_limit_q16": _q(drive_limit, Q_SIG),
         "step_gate_q16": _q(step_gate, Q_SIG), "step_hold": step_hold,
