@@ -43,6 +43,8 @@ class FirmwareConfig:
     terrain_ends_counts: tuple[int, ...] = ()
     terrain_torque: tuple[float, ...] = ()
     dmc_preview_speed: float | None = None
+    # eco (firmware/eco.py): the checked eco table document (tools/eco_table.py).
+    eco_table: dict[str, Any] | None = None
     # Kalman filter constants (tools/kalman_design.py); None: count-difference speed.
     kalman: dict[str, Any] | None = None
     current_limit: float = 5.6    # A, the current-mode setpoint range (the ADC's full scale)

@@ -1,10 +1,12 @@
-"""The firmware's controllers by name: open loop and PID here, the DMC laws in firmware/dmc.py.
+"""The firmware's controllers by name: open loop and PID here, the DMC laws in firmware/dmc.py,
+the eco policy in firmware/eco.py.
 Host-side controllers (tools/mpc_qp.py) are not firmware; the runner's registry
 (hil/controllers.py) adds them explicitly."""
 from __future__ import annotations
 
 from .config import MODE_VOLTAGE, Controller, ControllerFactory, FirmwareConfig
 from .dmc import DmcCurrent, DmcVoltage
+from .eco import Eco
 from .fixedpoint import clamp, floor_q, to_q
 from .pid import PidQ16
 
@@ -36,7 +38,8 @@ class PidSpeed:
 
 
 FIRMWARE_CONTROLLERS: dict[str, ControllerFactory] = {
-    "open-loop": OpenLoop, "pid": PidSpeed, "dmc-voltage": DmcVoltage, "dmc-current": DmcCurrent}
+    "open-loop": OpenLoop, "pid": PidSpeed, "dmc-voltage": DmcVoltage, "dmc-current": DmcCurrent,
+    "eco": Eco}
 
 
 def make_controller(name: str, config: FirmwareConfig) -> Controller:

@@ -9,6 +9,7 @@ An image is a folder:
     gains.json        the DMC gain table as `x80hil gains` writes it (predictive controllers)
     terrain_map.json  the terrain as the firmware previews it (TERRAIN_MAP_FORMAT; with gains)
     kalman.json       the Kalman constants as `x80hil kalman` writes them (Kalman estimator)
+    eco.json          the eco policy table as `x80hil eco-table` writes it (eco)
 
 `image_files(documents)` serialises the documents (floats written with repr: they round-trip
 exactly) and the manifest; `load_image(folder)` and `load_image_files(files)` verify every hash,
@@ -36,14 +37,15 @@ IMAGE_FORMAT = "x80hil-firmware-image-1"
 CONFIG_FORMAT = "x80hil-firmware-config-1"
 TERRAIN_MAP_FORMAT = "x80hil-terrain-map-1"
 GAINS_FORMAT, GAINS_VERSION = "x80hil-dmc-gains", 1
+ECO_FORMAT, ECO_VERSION = "x80hil-eco-table", 1
 KALMAN_FORMAT = "x80hil-kalman-3"       # -3: "model" says voltage or current drive
 KALMAN_OLD_FORMATS = ("x80hil-kalman-2",)  # voltage-only, no "model": refused, with a reason
 MANIFEST = "manifest.json"
-PARTS = ("config", "gains", "terrain_map", "kalman")
+PARTS = ("config", "gains", "terrain_map", "kalman", "eco")
 # The scalar FirmwareConfig fields config.json carries (the tables travel in their own files).
 CONFIG_FIELDS = tuple(f.name for f in fields(FirmwareConfig)
                       if f.name not in ("gain_table", "terrain_ends_counts", "terrain_torque", "kalman",
-                                        "supervisor"))
+                                        "supervisor", "eco_table"))
 
 
 class ImageError(InputError):
@@ -120,6 +122,63 @@ def _check_fixed(fixed: object, source: str) -> None:
             raise ImageError(f"{source}: omega_index or bias filter out of range")
     except KeyError as exc:
         raise ImageError(f"{source}: fixed-point table {exc} missing") from None
+
+
+# The eco table's limits (tools/eco_table.py makes tables inside them; firmware/eco.py's overflow
+# analysis assumes them): nodes, the node spacing's shift, the time format, the gain.
+ECO_MAX_NODES = 4096
+ECO_MAX_NODE_SHIFT = 24
+ECO_T_FRAC = 12
+ECO_GAIN_LIMIT = 1 << 24            # Q16 V per period: 256 V per period of lateness
+
+
+def check_eco_table(doc: object, params_sha256: str, source: str = "<eco table>") -> dict[str, Any]:
+    """An eco table is usable only if it is ours, intact, made for these parameters, and its
+    integers lie where firmware/eco.py's overflow analysis assumes (the hash only says it was not
+    altered by accident; a table altered with its hash recomputed is caught by these ranges)."""
+    if not isinstance(doc, dict) or doc.get("format") != ECO_FORMAT:
+        raise ImageError(f"{source}: not an x80hil eco table")
+    if doc.get("version") != ECO_VERSION:
+        raise ImageError(f"{source}: eco table version {doc.get('version')!r}, this firmware reads "
+                         f"version {ECO_VERSION}")
+    if doc.get("sha256") != document_sha256(doc):
+        raise ImageError(f"{source}: content hash mismatch (the table was altered or truncated)")
+    if doc.get("params_sha256") != params_sha256:
+        raise ImageError(f"{source}: made for parameters {str(doc.get('params_sha256'))[:12]}..., "
+                         f"not for {params_sha256[:12]}...")
+    for key in ("ts", "voltage_limit_v"):
+        v = doc.get(key)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+            raise ImageError(f"{source}: {key} = {v!r} is not a positive number")
+    f = doc.get("fixed")
+    if not isinstance(f, dict):
+        raise ImageError(f"{source}: no fixed-point tables")
+
+    def whole(name: str, v: object, lo: int, hi: int) -> int:
+        if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+            raise ImageError(f"{source}: fixed-point {name} = {v!r} is outside {lo}..{hi}")
+        return v
+
+    try:
+        shift = whole("node_shift", f["node_shift"], 0, ECO_MAX_NODE_SHIFT)
+        whole("t_frac", f["t_frac"], ECO_T_FRAC, ECO_T_FRAC)
+        arrays = {name: f[name] for name in ("volts", "t", "gain")}
+        finish = f["finish_counts"]
+    except KeyError as exc:
+        raise ImageError(f"{source}: fixed-point table {exc} missing") from None
+    lengths = {len(a) if isinstance(a, list) else -1 for a in arrays.values()}
+    n = lengths.pop()
+    if lengths or not 2 <= n <= ECO_MAX_NODES:
+        raise ImageError(f"{source}: volts, t and gain must be lists of one length, 2..{ECO_MAX_NODES}")
+    vlim = math.floor(doc["voltage_limit_v"] * 65536)
+    whole("finish_counts", finish, 1, (n - 1) << shift)
+    previous = 0
+    for i in range(n):
+        whole(f"volts[{i}]", arrays["volts"][i], -vlim, vlim)
+        whole(f"gain[{i}]", arrays["gain"][i], 0, ECO_GAIN_LIMIT)
+        # arrival times from 0, never decreasing along the path, an int32
+        previous = whole(f"t[{i}]", arrays["t"][i], previous, INT32[1])
+    return doc
 
 
 def image_files(controller: str, documents: Mapping[str, Mapping[str, Any]]) -> dict[str, bytes]:
@@ -232,6 +291,12 @@ def config_from_documents(docs: Mapping[str, Any], source: str = "<image>") -> F
         tm = _part(docs, "terrain_map", TERRAIN_MAP_FORMAT, "an x80hil terrain map", params_sha, source)
         tables["terrain_ends_counts"] = tuple(int(e) for e in tm["ends_counts"])
         tables["terrain_torque"] = tuple(float(t) for t in tm["torque_nm"])
+    if "eco" in docs:
+        tables["eco_table"] = check_eco_table(docs["eco"], params_sha, f"{source}/eco.json")
+        for key, field_name in (("ts", "ts"), ("voltage_limit_v", "voltage_limit")):
+            if docs["eco"][key] != cfg[field_name]:
+                raise ImageError(f"{source}/eco.json: made for {key} {docs['eco'][key]!r}, the config's "
+                                 f"{field_name} is {cfg[field_name]!r}")
     if "kalman" in docs:
         tables["kalman"] = _check_kalman(docs, cfg, params_sha, source)
     return FirmwareConfig(**{key: cfg[key] for key in CONFIG_FIELDS},

@@ -9,13 +9,13 @@ from __future__ import annotations
 import argparse
 import sys
 
-from tools import gains, kalman_design
+from tools import eco_table, gains, kalman_design
 
 from . import cmd_deploy, cmd_faults, cmd_hil, cmd_identify, cmd_info, cmd_offline, cmd_optimum
 from .errors import InputError, RunFailed, Terminated
 
 COMMAND_MODULES = (cmd_hil, cmd_offline, cmd_deploy, cmd_identify, cmd_info, cmd_optimum, cmd_faults, gains,
-                   kalman_design)
+                   kalman_design, eco_table)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -18,8 +18,9 @@ from tools.mpc_qp import MpcQp
 class ControllerEntry:
     factory: ControllerFactory
     node_module: str          # `python -m MODULE` runs it in a HIL run
-    predictive: bool          # needs a gain table and the terrain map
+    predictive: bool          # the predictive controllers' voltage limit, and a table
     requires: tuple[str, str] | None = None   # (module, the extra that installs it)
+    table: str = "gains"      # a predictive controller's: the DMC gain table and terrain map, or "eco"
 
     def missing(self) -> str | None:
         """What to install when the controller's optional dependency is absent, else None."""
@@ -29,7 +30,8 @@ class ControllerEntry:
 
 
 CONTROLLERS: dict[str, ControllerEntry] = {
-    **{name: ControllerEntry(factory, "firmware", name.startswith("dmc-"))
+    **{name: ControllerEntry(factory, "firmware", name.startswith("dmc-") or name == "eco",
+                             table="eco" if name == "eco" else "gains")
        for name, factory in FIRMWARE_CONTROLLERS.items()},
     "mpc-qp": ControllerEntry(MpcQp, "tools.mpc_qp", True, requires=("osqp", "mpc")),
 }

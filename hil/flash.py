@@ -14,6 +14,7 @@ from firmware.config import FirmwareConfig
 from firmware.image import CONFIG_FORMAT, document_bytes, image_files, load_image_files
 from plant_emulator.params import RobotParams
 from plant_emulator.setup import PlantSetup, setup_document
+from tools.eco_table import cached_table as eco_table
 from tools.gains import check_table, make_table, settings_from_options, terrain_map
 from tools.kalman_design import design as design_kalman
 from tools.kalman_design import design_current as design_kalman_current
@@ -51,9 +52,11 @@ def firmware_documents(sc: Scenario) -> dict[str, dict[str, Any]]:
         "current_limit": p.current_adc_full_scale / p.current_adc_counts_per_amp,
         "dmc_preview_speed": options.get("preview_speed"),
         "supervisor": supervisor_limits(sc)}}
-    if sc.predictive:
+    if sc.table == "gains":
         docs["gains"] = check_table(make_table(p, settings_from_options(sc.controller, sc.ts, options)), p)
         docs["terrain_map"] = terrain_map(p, sc.terrain)
+    elif sc.table == "eco":
+        docs["eco"] = eco_table(p, sc.terrain, sc.arrival_deadline, sc.voltage_limit, sc.ts)
     if sc.estimator == "kalman":
         model = docs["gains"]["model"] if "gains" in docs else "voltage"   # the table's model: the drive's mode
         docs["kalman"] = kalman_constants(p, sc.ts, sc.command_delay, model,

@@ -33,6 +33,8 @@ def add_scenario_args(p: argparse.ArgumentParser) -> None:
                         "lists the keys)")
     p.add_argument("--seed", type=int, default=0, help="seed of every random source")
     p.add_argument("--duration", type=float, default=DEFAULT_DURATION, help="seconds to run")
+    p.add_argument("--deadline", type=float, default=None,
+                   help="eco: arrive at the finish line by this many seconds (default: --duration)")
     p.add_argument("--speed-ref", type=float, default=DEFAULT_SPEED_REF,
                    help="ground speed setpoint, m/s (a preset's own setpoint wins)")
     p.add_argument("--estimator", default="kalman", choices=ESTIMATORS,
@@ -47,7 +49,7 @@ def scenario_args(args: argparse.Namespace) -> dict[str, Any]:
         raise InputError(str(exc)) from None
     return {"terrain": args.terrain, "params": args.params, "overrides": overrides or None,
             "seed": args.seed, "duration": args.duration, "speed_ref": args.speed_ref,
-            "estimator": args.estimator}
+            "estimator": args.estimator, "deadline": getattr(args, "deadline", None)}
 
 
 def scenario_from_args(args: argparse.Namespace, preset: str | None = None, **extra: Any) -> Scenario:

@@ -42,6 +42,12 @@ class Scenario:
     pid_gains: tuple[float, float, float] = (10.0, 0.7, 0.01)   # the paper's Kp, Ki, Kd (wheel rad/s)
     command_delay: float = 0.0     # s after the sample instant that a command takes effect (Kalman model)
     label: str = ""                # the preset's name, or the controller's
+    deadline: float | None = None  # s, eco's arrival deadline; None: the run's duration
+
+    @property
+    def arrival_deadline(self) -> float:
+        """When eco must be across: `deadline`, else the end of the run."""
+        return self.n_steps * self.ts if self.deadline is None else self.deadline
 
     @property
     def n_steps(self) -> int:
@@ -50,6 +56,11 @@ class Scenario:
     @property
     def predictive(self) -> bool:
         return CONTROLLERS[self.controller].predictive
+
+    @property
+    def table(self) -> str | None:
+        """The table a predictive controller is flashed with ("gains" or "eco"); None: none."""
+        return CONTROLLERS[self.controller].table if self.predictive else None
 
     @property
     def voltage_limit(self) -> float:
@@ -87,6 +98,9 @@ def make_scenario(controller: str, terrain: str = "ditch", params: str | None = 
     voltage = kw.get("open_loop_voltage")
     if voltage is not None and not math.isfinite(voltage):
         raise InputError(f"open-loop voltage must be a finite number of volts, got {voltage}")
+    deadline = kw.get("deadline")
+    if deadline is not None and not (math.isfinite(deadline) and deadline > 0):
+        raise InputError(f"deadline must be a positive number of seconds, got {deadline}")
     if kw.get("estimator") not in (None, *ESTIMATORS):
         raise InputError(f"unknown estimator {kw['estimator']!r}; choose from {', '.join(ESTIMATORS)}")
     kw = {k: v for k, v in kw.items() if v is not None}
