@@ -49,6 +49,8 @@ _TABLE = (
     Preset("dmc-current-momentum", "dmc-current", "dmc-current at 0.85 m/s",
            dict(MOMENTUM, controller_options={"bias_filter": 0.05})),
     Preset("mpc-qp-momentum", "mpc-qp", "mpc-qp at 0.85 m/s", dict(MOMENTUM)),
+    # The least-energy crossing by the deadline (the run's duration): firmware/eco.py.
+    Preset("eco", "eco", "eco: least energy by the deadline, terrain preview"),
 )
 # For the PMS5005 board's 50 ms sensor period (x80hil deploy). The paper's gains, tuned for 20 ms,
 # chatter between the rails at 50 ms (offline at Ts 0.05: 496 J); Kp 3 and no D term are stable
