@@ -16,9 +16,10 @@ from .scenario import PREDICTIVE_VOLTAGE_LIMIT, Scenario
 
 
 def energy_bound(sc: Scenario, deadline_s: float | None = None) -> dict[str, Any]:
-    """The bound for `sc`'s robot and terrain by `deadline_s` (default: the run's duration). A
-    terrain or deadline no policy meets gives {"error": why} instead: the table says so."""
-    limits = Limits(deadline_s=sc.duration if deadline_s is None else deadline_s,
+    """The bound for `sc`'s robot and terrain by `deadline_s` (default: the scenario's arrival
+    deadline, `--deadline` or the run's duration, as eco's). A terrain or deadline no policy
+    meets gives {"error": why} instead: the table says so."""
+    limits = Limits(deadline_s=sc.arrival_deadline if deadline_s is None else deadline_s,
                     voltage_limit_v=min(PREDICTIVE_VOLTAGE_LIMIT, sc.params.battery_voltage))
     doc: dict[str, Any] = {"deadline_s": limits.deadline_s, "voltage_limit_v": limits.voltage_limit_v,
                            "method": f"direct collocation (casadi/IPOPT), {DEFAULT_INTERVALS} intervals"}

@@ -23,6 +23,7 @@ from .cmd_offline import add_figures_arg, add_voltage_arg, faulted, run_files, r
 from .errors import InputError
 from .figures import plot_overlay
 from .files import Writer, check_output_folder, write_outputs
+from .flash import image_refusal
 from .helpformat import DefaultsHelpFormatter
 from .offline import run_offline
 from .options import add_run_choice, add_scenario_args, scenario_from_args
@@ -136,7 +137,11 @@ def offline_metrics(sc: Scenario) -> dict[str, Any]:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    scenarios = {name: scenario_from_args(args, preset=name) for name in TABLE_ROWS}
+    every = {name: scenario_from_args(args, preset=name) for name in TABLE_ROWS}
+    refused = {name: why for name, sc in every.items() if (why := image_refusal(sc)) is not None}
+    scenarios = {name: sc for name, sc in every.items() if name not in refused}
+    if not scenarios:
+        raise InputError(f"no preset can run in this window: {next(iter(refused.values()))}")
     bus_cfg = _bus(args)
     if args.jobs < 1:
         raise InputError(f"--jobs must be >= 1, got {args.jobs}")
@@ -155,6 +160,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     executor = ThreadPoolExecutor(max_workers=jobs)
     bus_text = bus_cfg.describe() if bus_cfg is not None else "python-can-remote servers on 127.0.0.1, one per run"
     say(f"x80hil demo: {len(scenarios)} HIL runs ({args.clock}, {jobs} at a time) over {bus_text}")
+    for name, why in refused.items():
+        say(f"  {name}: refused: {why}")
     try:
         offline = ({name: pool.apply_async(offline_metrics, (sc,)) for name, sc in scenarios.items()}
                    if pool is not None else {})
@@ -175,10 +182,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
                     b.update(1)
         results = {name: results[name] for name in scenarios}      # in the presets' order
         bound = energy_bound(next(iter(scenarios.values())))
-        rows = table_rows({name: r.record.metrics() for name, r in results.items()}, bound)
+        rows = table_rows({name: r.record.metrics() for name, r in results.items()}, bound, refused)
         for r in rows:
             if r["label"] not in results:
-                continue                   # the bound's row
+                continue                   # the bound's row, a refused one
             h = results[r["label"]].hil
             r.update({"hil_clock": h["clock"], "hil_frames": h["frames_total"], "hil_lost": h["lost_total"],
                       "hil_speed_vs_realtime": h["speed_vs_realtime"]})

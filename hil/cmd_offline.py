@@ -11,6 +11,7 @@ from .bound import energy_bound
 from .errors import InputError
 from .figures import plot_overlay, plot_run
 from .files import Writer, check_output_folder, write_outputs
+from .flash import image_refusal
 from .helpformat import DefaultsHelpFormatter
 from .offline import run_offline
 from .options import add_run_choice, add_scenario_args, scenario_from_args
@@ -106,13 +107,18 @@ def cmd_sim(args: argparse.Namespace) -> int:
 def cmd_compare(args: argparse.Namespace) -> int:
     check_output_folder(args.out)
     records: dict[str, RunRecord] = {}
+    scenarios = {name: scenario_from_args(args, preset=name) for name in TABLE_ROWS}
+    refused = {name: why for name, sc in scenarios.items() if (why := image_refusal(sc)) is not None}
     with bar(len(TABLE_ROWS), "compare", unit="run") as b:
-        for name in TABLE_ROWS:
-            records[name] = run_offline(scenario_from_args(args, preset=name))
-            say(f"  {summary_line(records[name])}")
+        for name, sc in scenarios.items():
+            if name in refused:
+                say(f"  {name}: refused: {refused[name]}")
+            else:
+                records[name] = run_offline(sc)
+                say(f"  {summary_line(records[name])}")
             b.update(1)
-    bound = energy_bound(scenario_from_args(args, preset=TABLE_ROWS[0]))
-    rows = table_rows({name: rec.metrics() for name, rec in records.items()}, bound)
+    bound = energy_bound(scenarios[TABLE_ROWS[0]])
+    rows = table_rows({name: rec.metrics() for name, rec in records.items()}, bound, refused)
     md = markdown(rows, f"Offline runs on {args.terrain}, seed {args.seed}")
     files: dict[str, Writer] = {
         "compare.md": partial(write_text, text=md),

@@ -19,6 +19,7 @@ from tools.gains import check_table, make_table, settings_from_options, terrain_
 from tools.kalman_design import design as design_kalman
 from tools.kalman_design import design_current as design_kalman_current
 
+from .errors import InputError
 from .files import write_outputs
 from .record import write_bytes
 from .scenario import Scenario
@@ -85,6 +86,16 @@ def supervisor_limits(sc: Scenario) -> dict[str, Any]:
 def scenario_image(sc: Scenario) -> dict[str, bytes]:
     """The firmware image of a scenario, as its files' bytes."""
     return image_files(sc.controller, firmware_documents(sc))
+
+
+def image_refusal(sc: Scenario) -> str | None:
+    """Why a scenario's image cannot be made (eco with a window no policy crosses in, say), or
+    None: compare and demo show such a row as refused instead of failing every other row."""
+    try:
+        scenario_image(sc)
+    except InputError as exc:
+        return str(exc)
+    return None
 
 
 def plant_setup(sc: Scenario) -> PlantSetup:

@@ -8,14 +8,21 @@ from typing import Any
 from .presets import PAPER, PRESETS
 
 
-def table_rows(results: dict[str, dict[str, Any]], bound: dict[str, Any] | None = None) -> list[dict[str, Any]]:
-    """Rows in the order given; `results` maps a preset name to its run's metrics; `bound`
-    (hil/bound.py) adds each run's energy to the finish line as a ratio to it, and its own row."""
-    pid = results.get("pid")
+def table_rows(results: dict[str, dict[str, Any]], bound: dict[str, Any] | None = None,
+               refused: dict[str, str] | None = None) -> list[dict[str, Any]]:
+    """Rows in the presets' order; `results` maps a preset name to its run's metrics; `bound`
+    (hil/bound.py) adds each run's energy to the finish line as a ratio to it, and its own row;
+    `refused` names the presets that could not run here, and why."""
+    refused = refused or {}
     bound_j = None if bound is None else bound.get("energy_to_finish_j")
-    rows = []
-    for name, r in results.items():
+    rows: list[dict[str, Any]] = []
+    for name in (n for n in PRESETS if n in results or n in refused):
         preset = PRESETS[name]
+        if name in refused:
+            rows.append({"label": name, "what": preset.what, "controller": preset.controller,
+                         "refused": refused[name]})
+            continue
+        r, pid = results[name], results.get("pid")
         paper = PAPER.get(preset.paper or "", {})
         rows.append({
             "label": name, "what": preset.what, "controller": preset.controller,
@@ -65,6 +72,9 @@ def markdown(rows: list[dict[str, Any]], title: str) -> str:
             lines.append(f"| **bound** | {r['what']} | – | {_f(r['crossing_time_s'], '.2f')} "
                          f"| {_f(r['energy_to_finish_j'], '.2f')} | {_f(r['energy_to_finish_vs_bound'], '.2f')} "
                          f"| – | – | – | – | – |")
+            continue
+        if "refused" in r:
+            lines.append(f"| {r['label']} | {r['what']} | refused: {r['refused']} | – | – | – | – | – | – | – | – |")
             continue
         crossed = "yes" if r["crossed"] else f"no ({r['distance_m']:.2f} m)"
         lines.append(

@@ -566,13 +566,18 @@ def test_demo_prints_the_table_of_every_controller(tmp_path):
     r = _x80hil("demo", "--duration", "1", "--check-offline", "--no-figures", "--out", str(out))
     assert r.returncode == 0, r.stderr
     assert "HIL runs (lockstep" in r.stdout
+    rows = json.loads((out / "compare.json").read_text())["rows"]
+    # in 1 s no policy crosses: eco refuses to make its table and the bound says why
+    refused = {row["label"] for row in rows if "refused" in row}
+    assert refused == {"eco"} and "| eco | " in r.stdout and "refused: no policy" in r.stdout
     for label in labels:
         assert f"| {label} |" in r.stdout
         for name in ("run.json", "timeseries.csv", "hil.json", "hil.blf"):
-            assert (out / label / name).is_file()
-    rows = json.loads((out / "compare.json").read_text())["rows"]
-    assert rows[-1]["label"] == "bound" and "error" in rows[-1]["bound"]    # no policy crosses in 1 s
+            assert (out / label / name).is_file() == (label not in refused)
+    assert rows[-1]["label"] == "bound" and "error" in rows[-1]["bound"]
     for row in rows[:-1]:  # lockstep over the bus = offline
+        if row["label"] in refused:
+            continue
         assert row["energy_j"] == pytest.approx(row["offline_energy_j"], rel=1e-6)
         assert row["crossed"] == row["offline_crossed"]
     assert (out / "compare.md").is_file() and not list(out.rglob("*.png"))   # --no-figures
