@@ -70,7 +70,7 @@ def markdown(rows: list[dict[str, Any]], title: str) -> str:
     for r in rows:
         if r["label"] == "bound":
             lines.append(f"| **bound** | {r['what']} | – | {_f(r['crossing_time_s'], '.2f')} "
-                         f"| {_f(r['energy_to_finish_j'], '.2f')} | {_f(r['energy_to_finish_vs_bound'], '.2f')} "
+                         f"| {_f(r['energy_to_finish_j'], '.2f')} | {_f(r['energy_to_finish_vs_bound'], '.3f')} "
                          f"| – | – | – | – | – |")
             continue
         if "refused" in r:
@@ -79,7 +79,7 @@ def markdown(rows: list[dict[str, Any]], title: str) -> str:
         crossed = "yes" if r["crossed"] else f"no ({r['distance_m']:.2f} m)"
         lines.append(
             f"| {r['label']} | {r['what']} | {crossed} | {_f(r['crossing_time_s'], '.2f')} "
-            f"| {_f(r['energy_to_finish_j'], '.2f')} | {_f(r['energy_to_finish_vs_bound'], '.2f')} "
+            f"| {_f(r['energy_to_finish_j'], '.2f')} | {_f(r['energy_to_finish_vs_bound'], '.3f')} "
             f"| {r['energy_j']:.1f} | {_f(r['energy_vs_pid'], '.2f')} | {r['peak_power_w']:.1f} "
             f"| {_f(r['paper_energy_j'], '.1f')} | {_f(r['paper_energy_vs_pid'], '.2f')} |")
     return "\n".join(lines) + "\n"
