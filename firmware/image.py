@@ -71,18 +71,25 @@ def document_bytes(doc: Mapping[str, Any]) -> bytes:
     return (json.dumps(doc, indent=1, sort_keys=True, allow_nan=False) + "\n").encode()
 
 
-def check_gain_table(doc: object, params_sha256: str, source: str = "<table>") -> dict[str, Any]:
-    """A DMC table is usable only if it is ours, intact, and made for these parameters."""
-    if not isinstance(doc, dict) or doc.get("format") != GAINS_FORMAT:
-        raise ImageError(f"{source}: not an x80hil DMC gain table")
-    if doc.get("version") != GAINS_VERSION:
-        raise ImageError(f"{source}: table version {doc.get('version')!r}, this firmware reads "
-                         f"version {GAINS_VERSION}")
+def _check_table(doc: object, fmt: str, version: int, what: str, params_sha256: str,
+                 source: str) -> dict[str, Any]:
+    """A table's format, version, content hash and parameter set."""
+    if not isinstance(doc, dict) or doc.get("format") != fmt:
+        raise ImageError(f"{source}: not an x80hil {what}")
+    if doc.get("version") != version:
+        raise ImageError(f"{source}: {what} version {doc.get('version')!r}, this firmware reads "
+                         f"version {version}")
     if doc.get("sha256") != document_sha256(doc):
         raise ImageError(f"{source}: content hash mismatch (the table was altered or truncated)")
     if doc.get("params_sha256") != params_sha256:
         raise ImageError(f"{source}: made for parameters {str(doc.get('params_sha256'))[:12]}..., "
                          f"not for {params_sha256[:12]}...")
+    return doc
+
+
+def check_gain_table(doc: object, params_sha256: str, source: str = "<table>") -> dict[str, Any]:
+    """A DMC table is usable only if it is ours, intact, and made for these parameters."""
+    doc = _check_table(doc, GAINS_FORMAT, GAINS_VERSION, "DMC gain table", params_sha256, source)
     if doc.get("model") not in ("voltage", "current"):
         raise ImageError(f"{source}: unknown model {doc.get('model')!r}")
     _check_fixed(doc.get("fixed"), source)
@@ -136,16 +143,7 @@ def check_eco_table(doc: object, params_sha256: str, source: str = "<eco table>"
     """An eco table is usable only if it is ours, intact, made for these parameters, and its
     integers lie where firmware/eco.py's overflow analysis assumes (the hash only says it was not
     altered by accident; a table altered with its hash recomputed is caught by these ranges)."""
-    if not isinstance(doc, dict) or doc.get("format") != ECO_FORMAT:
-        raise ImageError(f"{source}: not an x80hil eco table")
-    if doc.get("version") != ECO_VERSION:
-        raise ImageError(f"{source}: eco table version {doc.get('version')!r}, this firmware reads "
-                         f"version {ECO_VERSION}")
-    if doc.get("sha256") != document_sha256(doc):
-        raise ImageError(f"{source}: content hash mismatch (the table was altered or truncated)")
-    if doc.get("params_sha256") != params_sha256:
-        raise ImageError(f"{source}: made for parameters {str(doc.get('params_sha256'))[:12]}..., "
-                         f"not for {params_sha256[:12]}...")
+    doc = _check_table(doc, ECO_FORMAT, ECO_VERSION, "eco table", params_sha256, source)
     for key in ("ts", "voltage_limit_v"):
         v = doc.get(key)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
