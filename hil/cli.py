@@ -22,8 +22,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="x80hil",
         description="Hardware-in-the-loop emulation of the Dr Robot X80 drive: offline and CAN bus "
-                    "runs of open-loop, PID and predictive controllers across terrain, firmware "
-                    "images, DMC gain tables and the Kalman design. `x80hil COMMAND --help` for each.")
+                    "runs of open-loop, PID, predictive and energy-optimal (eco) controllers across "
+                    "terrain, the energy bound they are held to, firmware images and their tables, "
+                    "deployment to a PMS5005 board, parameter identification from logs, and a fault "
+                    "campaign. `x80hil COMMAND --help` for each.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in COMMAND_MODULES:
         module.add_parsers(sub)
