@@ -102,7 +102,7 @@ class FirmwareCore:
             # Distance along the path: the mean of both wheels, in encoder counts.
             distance = div_trunc(self.odometry[0].total + self.odometry[1].total, 2)
         self.steps += 1
-        if self.supervisor is not None and self.supervise(adc):
+        if self.supervisor is not None and self.supervise(adc, periods):
             self.command_q[0] = self.command_q[1] = 0
             return 0, 0
         for m in (0, 1):
@@ -110,7 +110,7 @@ class FirmwareCore:
             self.command_q[m] = clamp(u, -self.limit_q, self.limit_q)
         return self.command_q[0], self.command_q[1]
 
-    def supervise(self, adc: tuple[int, int]) -> int:
+    def supervise(self, adc: tuple[int, int], periods: int = 1) -> int:
         """The supervisor's checks on both motors; returns the latched fault bits (non-zero: the
         output is zero from this step on)."""
         assert self.supervisor is not None
@@ -120,7 +120,7 @@ class FirmwareCore:
             kf = None if self.kalman is None else self.kalman[m]
             faults = self.supervisor.check(m, self.speed_q[m], self.command_q[m], adc[m],
                                            0 if kf is None else kf.innovation_p,
-                                           0 if kf is None else kf.innovation_i)
+                                           0 if kf is None else kf.innovation_i, periods)
         if faults and not already:
             self.fault_step = self.steps - 1
         return faults

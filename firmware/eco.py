@@ -27,7 +27,8 @@ the robot could make it late); k - t*(d) measures, from the encoder and the peri
 late the robot is against the optimum at the same distance, and where the optimum is not at the
 limit (the eased parts, the final coast) more voltage brings it back. Linearised about the
 optimum (dv/dt = b V - beta v + ..., de/dt = -dv/v*), the gain K = beta^2 v*/(4 b) makes that loop
-critically damped (natural frequency beta/2) at every speed: computed from the robot's
+critically damped (natural frequency beta/2) at every speed; within 4/beta of the arrival the
+table raises it to catch up in the time left (tools/eco_table.py): computed from the robot's
 parameters, never tuned per terrain. The lower clamp min(V*, 0) keeps the feedback from ever
 plugging the motor (a negative voltage against forward motion draws energy to brake): when early
 it coasts. Speed and current are not used: the distance and the clock are what the encoder and

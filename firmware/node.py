@@ -39,7 +39,9 @@ from .image import Image, load_image
 from .supervisor import FAULT_SIGNALS
 
 HEARTBEAT_S = 0.1
-COASTED = 15            # CurrentFeedback.AppliedAge*: the motor coasted (no command applied)
+# CurrentFeedback.AppliedAge*'s value table (hil/bus/x80hil.dbc; tests/test_layers.py ties them).
+AGE_OLDER = 14          # the command applied is 14 or more periods old: which one is not known
+COASTED = 15            # no command applied: the motor coasted
 STALE_REALTIME_S = 0.1
 STALE_LOCKSTEP_S = 1.0
 IDLE_TIMEOUT_S = 60.0
@@ -170,7 +172,7 @@ class FirmwareShell(BusShell):
                 out.append(0)
                 continue
             step, cmd = self.sent_cmds[(k - 1 - age) & 15]
-            if step != k - 1 - age:
+            if age >= AGE_OLDER or step != k - 1 - age:
                 return None
             out.append(cmd[len(out)])
         if (out[0], out[1]) != (self.core.command_q[0], self.core.command_q[1]):

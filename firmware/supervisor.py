@@ -68,21 +68,22 @@ class Supervisor:
         self.innov_i = [0, 0]
 
     def check(self, motor: int, speed_q: int, command_q: int, adc: int,
-              innovation_p_q: int, innovation_i_q: int) -> int:
-        """One motor's checks for the period that just ended (`command_q` the command applied
-        over it); returns the latched bits of both motors."""
+              innovation_p_q: int, innovation_i_q: int, periods: int = 1) -> int:
+        """One motor's checks for the `periods` control periods since the last call (more than
+        one when feedback was lost; the readings stand for all of them), `command_q` the command
+        applied over them; returns the latched bits of both motors."""
         lim = self.limits
         bits = 0
         if lim.overcurrent_adc > 0:
-            self.overcurrent_run[motor] = self.overcurrent_run[motor] + 1 if adc >= lim.overcurrent_adc else 0
+            self.overcurrent_run[motor] = self.overcurrent_run[motor] + periods if adc >= lim.overcurrent_adc else 0
             if self.overcurrent_run[motor] >= lim.overcurrent_periods:
                 bits |= FAULT_OVERCURRENT
         if self.stall_q > 0:
             if abs(command_q) >= self.stall_q:
                 # The mean speed over a window of stall_periods with the command high all along:
                 # a count-difference speed flickers between 0 and one count per period.
-                self.stall_run[motor] += 1
-                self.stall_travel[motor] += speed_q        # int64 on the board
+                self.stall_run[motor] += periods
+                self.stall_travel[motor] += speed_q * periods      # int64 on the board
                 if self.stall_run[motor] >= lim.stall_periods:
                     if abs(self.stall_travel[motor]) <= self.stall_speed_q * lim.stall_periods:
                         bits |= FAULT_STALL

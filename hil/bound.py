@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from tools.optimum import DEFAULT_INTERVALS, Drive, Limits, full_voltage_crossing, solve_collocation
+from tools.optimum import DEFAULT_INTERVALS, Limits, least_energy
 
 from .errors import InputError
 from .scenario import PREDICTIVE_VOLTAGE_LIMIT, Scenario
@@ -24,11 +24,7 @@ def energy_bound(sc: Scenario, deadline_s: float | None = None) -> dict[str, Any
     doc: dict[str, Any] = {"deadline_s": limits.deadline_s, "voltage_limit_v": limits.voltage_limit_v,
                            "method": f"direct collocation (casadi/IPOPT), {DEFAULT_INTERVALS} intervals"}
     try:
-        drive = Drive(sc.params, sc.terrain)
-        full = full_voltage_crossing(drive, limits.voltage_limit_v)
-        if full.time_s > limits.deadline_s:
-            raise InputError(f"full voltage takes {full.time_s:.2f} s, more than the {limits.deadline_s:g} s deadline")
-        c = solve_collocation(drive, limits, "net", DEFAULT_INTERVALS, full)
+        _, c = least_energy(sc.params, sc.terrain, limits)
     except InputError as exc:
         return {**doc, "error": str(exc)}
     tr = c.trajectory

@@ -40,7 +40,7 @@ from tools.identify import FREE, Fit, Measurements, fit, validation_errors
 from .bus import wire
 from .cmd_deploy import settings_scenario
 from .errors import InputError
-from .files import write_atomic
+from .files import write_atomic, write_atomic_group
 from .helpformat import DefaultsHelpFormatter
 from .record import read_timeseries
 
@@ -264,12 +264,15 @@ def cmd_identify(args: argparse.Namespace) -> int:
             raise InputError("--validate predicts runs with --params: give no DIR and no --out")
         if args.params is None:
             raise InputError("--validate needs --params FILE (the identified parameters)")
+        if args.json is not None and (Path(args.json).is_dir() or not Path(args.json).absolute().parent.is_dir()):
+            raise InputError(f"--json {args.json}: must be a file in an existing folder")
         return validate(args, overrides)
     if not args.logs or args.out is None:
         raise InputError("say what to fit and where to write it: x80hil identify DIR... --out params.json")
     out = Path(args.out)
-    if out.is_dir() or not out.absolute().parent.is_dir():
-        raise InputError(f"--out {out}: must be a file in an existing folder")
+    for option, path in (("--out", out), ("--json", None if args.json is None else Path(args.json))):
+        if path is not None and (path.is_dir() or not path.absolute().parent.is_dir()):
+            raise InputError(f"{option} {path}: must be a file in an existing folder")
     given, given_doc = _load(args.params, overrides)
     logs: list[Measurements] = []
     priors: list[RobotParams] = []
@@ -297,9 +300,10 @@ def cmd_identify(args: argparse.Namespace) -> int:
         raise InputError(f"the fit gave an unusable parameter set: {exc}") from None
     summary = identified["_identification"]
     text = json.dumps(identified, indent=2, allow_nan=False) + "\n"
+    files: dict[Path, str] = {out: text}
     if args.json:
-        write_atomic(args.json, json.dumps(summary, indent=2, allow_nan=False) + "\n")
-    write_atomic(out, text)
+        files[Path(args.json)] = json.dumps(summary, indent=2, allow_nan=False) + "\n"
+    write_atomic_group(files)                       # both or neither
     print(report(result, logs))
     print(f"-> {out}")
     return 0

@@ -23,6 +23,7 @@ Each run is judged from its CAN log and the processes' statistics:
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -35,11 +36,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from plant_emulator.params import load_params
+
 from .bus import wire
 from .bus.server import BusServer, stop_process
 from .errors import RunFailed
 from .logdecode import log_frames
-from .runner import Child, HilOptions, run_hil
+from .runner import Child, HilOptions, Reaper, run_hil
 from .scenario import make_scenario
 
 DURATION_S = 2.4             # each run: 120 periods at 20 ms
@@ -85,7 +88,9 @@ def _catalogue() -> tuple[Fault, ...]:
                      safe_state=True),
                Fault("ADC stuck at 0", "inject", inject=("--fault", "adc-zero"), safe_state=True),
                Fault("ADC stuck at full scale", "inject", inject=("--fault", "adc-full"), safe_state=True),
-               Fault("ADC noise x10", "inject", inject=("--fault", "adc-noise"), safe_state=True),
+               # Added to the sensor's own noise: sqrt(1 + 99) = 10 times its standard deviation.
+               Fault("ADC noise x10", "inject", safe_state=True, inject=(
+                   "--fault", "adc-noise", "--adc-noise", f"{load_params().current_adc_noise * math.sqrt(99):.3f}")),
                Fault("NaN and inf in a float", "inject", inject=("--fault", "nan"))]
     return tuple(faults)
 
@@ -97,7 +102,10 @@ def run_fault(fault: Fault, work: Path) -> dict[str, Any]:
     """One run with `fault`; its table row."""
     work.mkdir(parents=True, exist_ok=True)
     sc = make_scenario("pid", duration=DURATION_S)
-    plant_server = BusServer().start()
+    # The campaign's own processes (servers, gateway, restarted nodes) die with it, however it
+    # dies, as a run's do (hil/reaper.py); the run's own are its runner's.
+    reaper = Reaper(None)
+    plant_server = BusServer().start(on_spawn=reaper.watch)
     fw_server = injector = None
     started: dict[str, Child] = {}
     restarted: list[subprocess.Popen[bytes]] = []
@@ -106,13 +114,14 @@ def run_fault(fault: Fault, work: Path) -> dict[str, Any]:
     error = None
     try:
         if fault.how == "inject":
-            fw_server = BusServer().start()
+            fw_server = BusServer().start(on_spawn=reaper.watch)
             with open(work / "injector.stderr", "wb") as err:
                 injector = subprocess.Popen(
                     [sys.executable, "-m", "hil.injector", "--plant-bus", plant_server.url, "--firmware-bus",
                      fw_server.url, "--at", str(AT_PERIOD), "--ts", str(sc.ts),
                      "--stats", str(work / "injector.json"), *fault.inject],
                     stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=err, start_new_session=True)
+            reaper.watch(injector)
             assert injector.stdout is not None
             if injector.stdout.readline().strip() != b"ready":      # its buses are open
                 raise RunFailed(f"the fault injector did not start: {(work / 'injector.stderr').read_text()}")
@@ -125,13 +134,15 @@ def run_fault(fault: Fault, work: Path) -> dict[str, Any]:
                 return
             fired.set()
             if fault.how == "server":
-                os.killpg(plant_server.proc.pid if plant_server.proc else 0, signal.SIGKILL)
+                assert plant_server.proc is not None       # started, or start() raised
+                os.killpg(plant_server.proc.pid, signal.SIGKILL)
                 return
             proc = started[fault.target].proc
             if fault.action in ("kill", "restart"):
                 os.killpg(proc.pid, signal.SIGKILL)
                 if fault.action == "restart":
                     restarted.append(_restart(started[fault.target], work))
+                    reaper.watch(restarted[-1])
             else:
                 os.killpg(proc.pid, signal.SIGSTOP)
                 t = threading.Timer(fault.stop_ms / 1000, _cont, (proc.pid,))
@@ -154,6 +165,7 @@ def run_fault(fault: Fault, work: Path) -> dict[str, Any]:
         if fw_server is not None:
             fw_server.stop()
         plant_server.stop()
+        reaper.release()
     return judge(fault, work, error, restarted_idle)
 
 
@@ -280,13 +292,12 @@ def account(work: Path, logged: Counter[str]) -> str:
                     problems.append(f"{name}: firmware sent {n}, log {logged[name]}")
                 continue
             c = {k: inj[k].get(f"to_plant:{name}", 0) for k in ("received", "forwarded", "dropped",
-                                                                 "duplicated", "injected")}
-            held = c["received"] - c["forwarded"] - c["dropped"]
+                                                                 "duplicated", "injected", "held")}
             if c["received"] != n:
                 problems.append(f"{name}: firmware sent {n}, gateway got {c['received']}")
-            if not 0 <= held <= 8:      # still delayed or half of a pair when the run ended
-                problems.append(f"{name}: gateway received {c['received']}, passed on or dropped "
-                                f"{c['forwarded'] + c['dropped']}")
+            if c["received"] != c["forwarded"] + c["dropped"] + c["held"]:
+                problems.append(f"{name}: gateway received {c['received']}, passed on {c['forwarded']}, "
+                                f"dropped {c['dropped']}, still held {c['held']}")
             if logged[name] != c["forwarded"] + c["duplicated"] + c["injected"]:
                 problems.append(f"{name}: log {logged[name]}, gateway sent "
                                 f"{c['forwarded'] + c['duplicated'] + c['injected']}")

@@ -102,7 +102,9 @@ def plot_overlay(records: dict[str, RunRecord], path: Path, bound: dict[str, Any
                  "label": label, "zorder": 2 + i}
         s, t = rec.shared["s"], rec.shared["t"]
         speed.plot(s, rec.shared["v"], **style)
-        energy.plot(s, np.cumsum(rec.motor["p_in"].sum(axis=1)) * rec.meta["ts"], **style)
+        # The energy at the start of each period (0 at the start) and after the last one.
+        spent = np.concatenate(([0.0], np.cumsum(rec.motor["p_in"].sum(axis=1)) * rec.meta["ts"]))
+        energy.plot(np.append(s, rec.meta["final_s_m"]), spent, **style)
         for ax, (col, _) in zip(axes.flat, PANELS):
             ax.plot(t, _series(rec, col), **{**style, "label": None})
     if bound is not None and "profile" in bound:

@@ -79,7 +79,7 @@ def supervisor_limits(sc: Scenario) -> dict[str, Any]:
         "stall_speed": 0.2, "stall_periods": max(1, round(0.5 / sc.ts)),
         "runaway_speed": 1.5 * no_load_wheel,
         # The filter's innovations, averaged over 64 periods: at most 0.33 counts and 0.012 A in
-        # the presets' runs (x80hil faults' ADC noise x10: 1.1 counts, 0.08 A).
+        # the presets' runs (x80hil faults' ADC noise x10: about 1.1 counts, 0.08 A).
         "innovation_counts": 4.0, "innovation_amps": 0.04}
 
 

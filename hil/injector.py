@@ -19,7 +19,8 @@ Faults (FAULTS), from period `--at` (the first EncoderFeedback with StepIndex >=
              in the DBC
   encoder-stuck, encoder-jump, adc-zero, adc-full, adc-noise
              the feedback to the firmware altered: the counters frozen, advanced by 1000
-             counts, the ADC at 0 or at full scale, or ten times the ADC's noise added
+             counts, the ADC at 0 or at full scale, or noise added (--adc-noise; the campaign adds
+             sqrt(99) times the sensor's own, for ten times its standard deviation)
   nan        a truth frame with a NaN after each real one, to the runner
 Every frame is counted (received, forwarded, dropped, duplicated, injected, per direction and
 message) and --stats writes the counts, so the campaign can account for each frame.
@@ -64,7 +65,9 @@ class Injector:
         self.buses = {"to_firmware": firmware_bus, "to_plant": plant_bus}
         self.fault, self.at, self.periods = fault, at, periods
         self.rate, self.delay_s, self.flood_rate, self.adc_noise = rate, delay_s, flood_rate, adc_noise
-        self.rng = random.Random(seed)
+        # One generator per direction: which frames are lost must not depend on how the two
+        # pump threads interleave.
+        self.rng = {d: random.Random(f"{seed}:{d}") for d in self.buses}
         self.locks = {d: threading.Lock() for d in self.buses}
         self.counts: dict[str, Counter[str]] = {k: Counter() for k in (
             "received", "forwarded", "dropped", "duplicated", "injected")}
@@ -107,10 +110,17 @@ class Injector:
                 continue
             self.count("received", direction, msg)
             name = wire.name_of(msg)
-            if name == "EncoderFeedback" and len(msg.data) == 8:
-                self.period = max(self.period, int.from_bytes(msg.data[4:8], "little"))
+            if name == "EncoderFeedback":
+                try:
+                    self.period = max(self.period, wire.decode(msg)[1]["StepIndex"])
+                except wire.WireError:
+                    pass
             if name in loop and self.active():
                 self.loop_frame(direction, name, msg)
+            elif name in loop and (parked := self.pair.pop(name, None)) is not None:
+                # The reorder window has closed: the frame held for a swap goes first.
+                self.send(direction, parked)
+                self.send(direction, msg)
             else:
                 self.send(direction, msg)
                 if name == "TruthCurrent" and self.fault == "nan" and self.active():
@@ -118,7 +128,7 @@ class Injector:
 
     def loop_frame(self, direction: str, name: str, msg: can.Message) -> None:
         f = self.fault
-        if f == "drop" and self.rng.random() < self.rate:
+        if f == "drop" and self.rng[direction].random() < self.rate:
             self.count("dropped", direction, msg)
         elif f == "delay":
             self._seq += 1
@@ -183,7 +193,8 @@ class Injector:
                 elif f == "adc-full":
                     sig[key] = full
                 elif f == "adc-noise":
-                    sig[key] = int(min(full, max(0, round(sig[key] + self.rng.gauss(0.0, self.adc_noise)))))
+                    noise = self.rng["to_firmware"].gauss(0.0, self.adc_noise)
+                    sig[key] = int(min(full, max(0, round(sig[key] + noise))))
         return wire.encode(name, **sig)
 
     def nan_truth(self) -> can.Message:
@@ -209,9 +220,22 @@ class Injector:
             if delay > 0:
                 time.sleep(delay)
 
+    def held_at_stop(self) -> dict[str, int]:
+        """Frames still delayed or waiting for their swap when the run ended, per direction:message."""
+        held: Counter[str] = Counter()
+        for direction, queue in self.held.items():
+            for _, _, msg in queue:
+                held[f"{direction}:{wire.id_key(msg.arbitration_id)}"] += 1
+        for name, parked in self.pair.items():
+            if parked is not None:
+                direction = "to_firmware" if name in LOOP_TO_FIRMWARE else "to_plant"
+                held[f"{direction}:{name}"] += 1
+        return dict(held)
+
     def stats(self) -> dict[str, Any]:
         with self.counts_lock:
             doc: dict[str, Any] = {k: dict(v) for k, v in self.counts.items()}
+        doc["held"] = self.held_at_stop()
         doc.update({"fault": self.fault, "at": self.at, "first_period": self.first_period,
                     "last_period": self.period})
         return doc
@@ -229,7 +253,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--delay-periods", type=float, default=1.0, help="delay: control periods")
     p.add_argument("--ts", type=float, default=0.02, help="the control period, s")
     p.add_argument("--flood-rate", type=float, default=7700.0, help="flood: frames per second")
-    p.add_argument("--adc-noise", type=float, default=27.0, help="adc-noise: std of the added noise, ADC counts")
+    p.add_argument("--adc-noise", type=float, default=29.85,
+                   help="adc-noise: std of the added noise, ADC counts (29.85: the X80's 3 counts times sqrt(99))")
     p.add_argument("--seed", type=int, default=0, help="drop: the generator's seed")
     p.add_argument("--stats", default=None, help="write the frame counts here (JSON) on exit")
     return p

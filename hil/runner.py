@@ -453,10 +453,12 @@ def _clock_lockstep(reader: Any, send: Callable[..., None], children: list[Child
         if truth is not None and truth["Final"]:
             return
         errors = _firmware_fault(msg, status_id)
-        if errors is not None and not faults:
-            faults.append({"process": "firmware", "errors": errors, "period": k})
+        if errors is not None:
+            if not faults:
+                faults.append({"process": "firmware", "errors": errors, "period": k})
             if "ErrStaleFeedback" in errors or not errors:
-                # Nothing answers the plant's feedback any more: the run cannot go on.
+                # Nothing answers the plant's feedback any more (also after a supervisor fault,
+                # whose zero commands had kept the run going): the run cannot go on.
                 raise HilError(f"the firmware faulted ({fault_text(errors)}) at step {k} of {n}")
         if now - last > step_timeout:
             what = (f"no motor commands for step {k}" if k < n

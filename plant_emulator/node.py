@@ -51,7 +51,9 @@ HEARTBEAT_S = 0.1
 WATCHDOG_S = 0.1
 COMMAND_WAIT_S = 0.5        # lockstep: how long a Step waits for its commands (wall clock)
 IDLE_TIMEOUT_S = 60.0       # no frame from the runner for this long: give up
-COASTED = 15                # CurrentFeedback.AppliedAge*: no command applied (or one 15+ periods old)
+# CurrentFeedback.AppliedAge*'s value table (hil/bus/x80hil.dbc; tests/test_layers.py ties them).
+AGE_OLDER = 14              # the command applied is 14 or more periods old
+COASTED = 15                # no command applied: the motor coasted
 
 
 class PlantShell(BusShell):
@@ -211,7 +213,7 @@ class PlantShell(BusShell):
                 drv = self.drivers[mode] = make_driver(mode, self.plant, self.setup.driver_voltage_limit)
             drv.step(wire.q_to_phys(c0[1]), wire.q_to_phys(c1[1]))
             # How old each applied command is: the next feedback tells the firmware.
-            self.applied_age = [min((k - c[2]) % 65536, COASTED) for c in (c0, c1)]
+            self.applied_age = [min((k - c[2]) % 65536, AGE_OLDER) for c in (c0, c1)]
         self.k = k + 1
         # Feedback first: it is on the loop's critical path, the truth is for the record only.
         if self.k < self.n:

@@ -35,14 +35,18 @@ def test_a_run_that_does_not_cross_has_no_energy_to_the_finish():
     assert not m["crossed"] and m["energy_to_finish_j"] is None and m["energy_drawn_to_finish_j"] is None
 
 
-def test_the_bound_is_the_collocation_optimum_and_an_impossible_deadline_says_why():
+def test_the_bound_agrees_with_dynamic_programming_and_an_impossible_deadline_says_why():
+    """The table's bound (collocation) against the other method on its coarsest grid: every DP
+    path is one the model drives, so it lies above, and within its grid's 2 %."""
     sc = make_scenario("pid")
     b = energy_bound(sc)
     drive = optimum.Drive(sc.params, sc.terrain)
     full = optimum.full_voltage_crossing(drive, 4.3)
-    direct = optimum.solve_collocation(drive, optimum.Limits(deadline_s=14.0, voltage_limit_v=4.3), "net",
-                                       optimum.DEFAULT_INTERVALS, full).trajectory
-    assert b["energy_to_finish_j"] == pytest.approx(direct.energy_net_j, rel=1e-9)
+    ds, dv, n_volts = optimum.Settings().dp_grids()[0]
+    dp = optimum.solve_dp(drive, optimum.Limits(deadline_s=14.0, voltage_limit_v=4.3), "net", ds, dv, n_volts,
+                          float(full.v.max())).trajectory
+    assert b["energy_to_finish_j"] < dp.energy_net_j < 1.02 * b["energy_to_finish_j"]
+    assert dp.time_s <= 14.0 + 1e-6
     assert b["crossing_time_s"] <= 14.0 + 1e-6 and b["profile"]["energy_j"][-1] == pytest.approx(
         b["energy_to_finish_j"], rel=1e-6)
     short = energy_bound(make_scenario("pid", duration=10.0))

@@ -243,3 +243,13 @@ def test_bad_command_lines(tmp_path, capsys):
     assert code == 2 and "not a run folder" in err
     code, err = identify("--validate", str(tmp_path), capsys=capsys)
     assert code == 2 and "--validate needs --params" in err
+
+
+def test_an_unwritable_json_summary_is_refused_before_the_fit(tmp_path):
+    """--json into a folder that does not exist: one line, exit 2, before any log is read or
+    any file written (it used to be a traceback after the fit)."""
+    out = tmp_path / "p.json"
+    p = subprocess.run([sys.executable, "-m", "hil.cli", "identify", str(tmp_path), "--out", str(out),
+                        "--json", str(tmp_path / "missing" / "s.json")], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "--json" in p.stderr and "Traceback" not in p.stderr
+    assert not out.exists()

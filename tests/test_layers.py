@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+from firmware import node as firmware_node
 from firmware.config import MODE_CURRENT, MODE_VOLTAGE
 from firmware.supervisor import FAULT_SIGNALS
 from hil.bus import wire
@@ -25,6 +26,7 @@ from hil.flash import scenario_image
 from hil.runner import HilOptions, run_hil
 from hil.scenario import make_scenario
 from plant_emulator import driver
+from plant_emulator import node as plant_node
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("firmware", "plant_emulator", "hil", "tools")
@@ -184,6 +186,10 @@ def test_mode_constants_are_the_dbc_value_table():
     assert (wire.FW_IDLE, wire.FW_RUNNING, wire.FW_FAULT, wire.FW_DONE) == (0, 1, 2, 3)
     assert wire.error_signals("FirmwareStatus") == ("ErrStaleFeedback", "ErrDeadlineMiss", "ErrBadFeedback",
                                                     *(name for _, name in FAULT_SIGNALS))
+    ages = {"OLDER": firmware_node.AGE_OLDER, "COASTED": firmware_node.COASTED}
+    assert wire.choices("CurrentFeedback", "AppliedAgeLeft") == ages == {
+        "OLDER": plant_node.AGE_OLDER, "COASTED": plant_node.COASTED}
+    assert wire.choices("CurrentFeedback", "AppliedAgeRight") == ages
     assert wire.error_signals("PlantStatus") == ("ErrWatchdog", "ErrBadCommand", "ErrOverrun", "ErrLateCommand")
 
 

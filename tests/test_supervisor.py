@@ -81,6 +81,15 @@ def test_stall_judges_the_mean_speed_of_its_window():
     assert window((1, 0, 0, 0)) == 25
 
 
+def test_a_step_that_spans_lost_periods_counts_them():
+    sup = Supervisor(LIMITS, LIMIT_Q)
+    assert sup.check(0, to_q(4.0), to_q(6.0), 4000, 0, 0, periods=2) == 0
+    assert sup.check(0, to_q(4.0), to_q(6.0), 4000, 0, 0, periods=1) == FAULT_OVERCURRENT   # 3 periods
+    sup = Supervisor(LIMITS, LIMIT_Q)
+    assert sup.check(0, 0, to_q(12.0), 500, 0, 0, periods=20) == 0
+    assert sup.check(0, 0, to_q(12.0), 500, 0, 0, periods=5) == FAULT_STALL          # 25 periods at 0
+
+
 def test_an_interrupted_condition_starts_counting_again():
     sup = Supervisor(LIMITS, LIMIT_Q)
     for _ in range(10):
@@ -134,7 +143,7 @@ def sensor_fault(kind, at):
             elif kind == "adc full scale":
                 adc = (4095, 4095)
             elif kind == "adc noise x10":
-                adc = tuple(int(np.clip(a + rng.normal(0, 27.0), 0, 4095)) for a in adc)
+                adc = tuple(int(np.clip(a + rng.normal(0, 3.0 * np.sqrt(99)), 0, 4095)) for a in adc)
         out = core.step(counts, adc)
         if core.faults and state["fault_at"] is None:
             state["fault_at"] = k
@@ -209,8 +218,9 @@ def test_the_supervisor_transcribes_to_c_bit_for_bit(seed, tmp_path):
         adc = int(rng.integers(3800, 4096)) if phase == 0 else int(rng.integers(0, 4096))
         ep = to_q(float(rng.normal(0.0, 6.0 if phase == 3 else 1.0)))
         ei = to_q(float(rng.normal(0.0, 0.06 if phase == 4 else 0.01)))
-        calls.append((m, speed, command, adc, ep, ei))
-        py.append(sup.check(m, speed, command, adc, ep, ei))
+        periods = int(rng.choice([1, 1, 1, 2, 3]))         # lost feedback in between, now and then
+        calls.append((m, speed, command, adc, ep, ei, periods))
+        py.append((sup.check(m, speed, command, adc, ep, ei, periods), sup.innov_p[m], sup.innov_i[m]))
         if k % 600 == 599:
             sup = Supervisor(LIMITS, LIMIT_Q)   # start again: every check gets its chance to latch
             calls.append(None)
@@ -222,11 +232,12 @@ def test_the_supervisor_transcribes_to_c_bit_for_bit(seed, tmp_path):
             continue
         if not chunk:
             continue
-        head = [sup.limits.overcurrent_adc, sup.limits.overcurrent_periods, sup.stall_q, sup.stall_speed_q,
-                sup.limits.stall_periods, sup.runaway_q, sup.innov_p_limit_q, sup.innov_i_limit_q, len(chunk)]
+        head = [sup.limits.overcurrent_adc, sup.limits.overcurrent_periods, LIMIT_Q, to_q(LIMITS.stall_fraction),
+                sup.stall_speed_q, sup.limits.stall_periods, sup.runaway_q, sup.innov_p_limit_q,
+                sup.innov_i_limit_q, len(chunk)]
         text = " ".join(map(str, head)) + "\n" + "\n".join(" ".join(map(str, c)) for c in chunk) + "\n"
         out = subprocess.run([str(exe)], input=text, capture_output=True, text=True, check=True)
-        c_out += [int(x) for x in out.stdout.split()]
+        c_out += [tuple(int(x) for x in line.split()) for line in out.stdout.splitlines()]
         chunk = []
-    assert c_out == py
-    assert {b for bits in py for b in (1, 2, 4, 8) if bits & b} == {1, 2, 4, 8}    # every check latched
+    assert c_out == py                         # bits and the running means, every call
+    assert {b for bits, _, _ in py for b in (1, 2, 4, 8) if bits & b} == {1, 2, 4, 8}    # every check latched

@@ -7,10 +7,14 @@ Per node i at distance s_i = i * 2^node_shift counts (the smallest shift >= MIN_
 nodes, to one past the finish line, fit ECO_MAX_NODES):
   - t*(s_i): when the optimum reaches s_i (past the finish: on at its final speed);
   - V*(s_i): the optimum's voltage averaged over the period [t*(s_i), t*(s_i) + Ts] (16 samples);
-  - K(s_i) = beta^2 max(v*(s_i), GAIN_MIN_SPEED) / (4 b) * Ts, V per period of lateness, with
-    beta = (Ka^2/Ra + D)/J_eff (the speed's decay rate, 1/s) and b = g Ka/(Ra J_eff N/r) (the
-    acceleration per volt): the lateness loop critically damped at the optimum's speed there.
-    GAIN_MIN_SPEED keeps a gain where the optimum starts from rest.
+  - K(s_i) = beta max(v*(s_i), GAIN_MIN_SPEED) / b * max(beta/4, 1/t_left) * Ts, V per period of
+    lateness, with beta = (Ka^2/Ra + D)/J_eff (the speed's decay rate, 1/s), b = g Ka/(Ra J_eff N/r)
+    (the acceleration per volt) and t_left the time from s_i to the optimum's arrival. Away from
+    the finish, beta/4 wins: K = beta^2 v/(4 b) Ts, the lateness loop critically damped at the
+    optimum's speed there. In the last 4/beta seconds (0.51 s on the X80) 1/t_left wins and the
+    gain grows (up to 25 times), so that lateness left near the line is made up in the time
+    left rather than on the loop's own time scale. GAIN_MIN_SPEED keeps a gain where the optimum
+    starts from rest.
 
 What it aims for: the optimum for the deadline less DEADLINE_MARGIN_S (or less half the slack
 full voltage leaves, when that is smaller), so that noise and model error, which the lateness
@@ -53,7 +57,15 @@ from hil.helpformat import DefaultsHelpFormatter
 from plant_emulator.jsonfile import read_json
 from plant_emulator.params import ParamsError, RobotParams, load_params, parse_overrides
 from plant_emulator.terrain import Terrain, TerrainError, load_terrain
-from tools.optimum import DEFAULT_INTERVALS, Drive, Limits, check_limits, full_voltage_crossing, solve_collocation
+from tools.optimum import (
+    DEFAULT_INTERVALS,
+    Drive,
+    Limits,
+    check_deadline,
+    check_limits,
+    full_voltage_crossing,
+    solve_collocation,
+)
 
 DEADLINE_MARGIN_S = 0.04
 GAIN_MIN_SPEED = 0.05          # m/s
@@ -105,10 +117,7 @@ def make_table(params: RobotParams, terrain: Terrain, deadline_s: float, voltage
                             f"at most {1 << (31 - ECO_T_FRAC)}")
     drive = Drive(params, terrain)
     full = full_voltage_crossing(drive, voltage_limit_v)      # InputError where it stalls
-    if deadline_s < full.time_s:
-        raise EcoTableError(f"no policy within {voltage_limit_v:g} V crosses {terrain.name!r} by the deadline "
-                            f"{deadline_s:g} s: the fastest crossing, full voltage all the way, takes "
-                            f"{full.time_s:.2f} s")
+    check_deadline(full, Limits(deadline_s, voltage_limit_v), terrain)
     target = aim(deadline_s, full.time_s)
     c = solve_collocation(drive, Limits(target, voltage_limit_v), "net", intervals, full)
     tr = c.trajectory

@@ -110,7 +110,9 @@ def simulate(params: RobotParams, m: Measurements) -> Prediction:
         vl, vr = volts[k]
         il = ir = 0.0
         if vl == vr == 0.0 and x[0] == x[1] == x[2] == x[3] == 0.0 and m.terrain.slopes_deg == (0.0,):
-            continue                    # at rest on the level with no voltage: it stays at rest
+            # No current, no speed, no voltage, level ground: it stays where it is.
+            counts[k + 1] = counts[k]
+            continue
         for _ in range(sub):
             plant.step(vl, vr)
             il += plant.mean_current[0]
@@ -273,7 +275,13 @@ def fit(logs: Sequence[Measurements], prior: RobotParams, free: Sequence[str] = 
     jw = jac / np.sqrt(deflate)[:, None]
     dof = max(r.size - len(free), 1)
     s2 = float(r @ r) / dof
-    cov_x = np.linalg.inv(jw.T @ jw) * s2
+    try:
+        cov_x = np.linalg.inv(jw.T @ jw) * s2
+    except np.linalg.LinAlgError:
+        weakest = free[int(np.argmin(np.linalg.norm(jw, axis=0)))]
+        raise InputError(f"these logs do not determine every parameter (the fit's Jacobian is singular; "
+                         f"least visible: {weakest}): excite the drive more (x80hil deploy --experiment "
+                         f"identify)") from None
     se_x = np.sqrt(np.diag(cov_x))
     corr = cov_x / np.outer(se_x, se_x)
     estimate = {k: float(x * s) for k, x, s in zip(free, res.x, problem.scale)}

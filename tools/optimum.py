@@ -714,6 +714,25 @@ def trust(objective: str, o: dict[str, Any]) -> str:
             f"voltages, so it is tight to about that figure.")
 
 
+def check_deadline(full: FullVoltage, limits: Limits, terrain: Terrain) -> None:
+    """InputError when even full voltage all the way misses the deadline."""
+    if limits.deadline_s < full.time_s:
+        raise InputError(f"no policy within {limits.voltage_limit_v:g} V crosses {terrain.name!r} by the "
+                         f"deadline {limits.deadline_s:g} s: the fastest crossing, full voltage all the way, "
+                         f"takes {full.time_s:.2f} s")
+
+
+def least_energy(params: RobotParams, terrain: Terrain, limits: Limits,
+                 intervals: int = DEFAULT_INTERVALS) -> tuple[FullVoltage, CollocationResult]:
+    """The net-energy optimum by collocation alone (about half a second; `compute_optimum` adds
+    the DP check and the plant's), with full voltage's crossing. InputError where full voltage
+    stalls on the terrain or misses the deadline."""
+    drive = Drive(params, terrain)
+    full = full_voltage_crossing(drive, limits.voltage_limit_v)
+    check_deadline(full, limits, terrain)
+    return full, solve_collocation(drive, limits, "net", intervals, full)
+
+
 def compute_optimum(params: RobotParams, terrain: Terrain, limits: Limits, settings: Settings = Settings(),
                     progress: Callable[[str], None] | None = None) -> Optimum:
     """The bound for net and drawn energy by both methods, their refinement studies, and the
@@ -723,10 +742,7 @@ def compute_optimum(params: RobotParams, terrain: Terrain, limits: Limits, setti
     check_limits(params, limits)
     drive = Drive(params, terrain)
     full = full_voltage_crossing(drive, limits.voltage_limit_v)
-    if limits.deadline_s < full.time_s:
-        raise InputError(f"no policy within {limits.voltage_limit_v:g} V crosses {terrain.name!r} by "
-                         f"{limits.deadline_s:g} s: the fastest crossing, full voltage all the way, takes "
-                         f"{full.time_s:.2f} s")
+    check_deadline(full, limits, terrain)
     ts = settings.ts
     full_sim = simulate(params, terrain, np.full(int(math.ceil(full.time_s / ts)) + 1, limits.voltage_limit_v), ts)
     v_max = float(full.v.max())

@@ -34,12 +34,14 @@ def realtime_scheduling() -> dict[str, Any]:
     """A real-time node asks Linux for SCHED_FIFO (granted to root or with CAP_SYS_NICE); what was
     in effect goes into its statistics. The loops sleep in `recv` between periods, so a FIFO
     process takes the CPU only for its work."""
+    if not hasattr(os, "sched_setscheduler"):      # not Linux
+        return {"policy": "the platform's default", "refused": "no SCHED_FIFO on this platform", "cpus": None}
     policy = "SCHED_OTHER"
     why = None
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(REALTIME_PRIORITY))
         policy = f"SCHED_FIFO {REALTIME_PRIORITY}"
-    except (OSError, AttributeError) as exc:       # AttributeError: not Linux
+    except OSError as exc:
         why = f"SCHED_FIFO refused: {exc}"
     return {"policy": policy, "refused": why, "cpus": sorted(os.sched_getaffinity(0))}
 
