@@ -19,6 +19,7 @@ from dataclasses import replace
 from firmware.core import FirmwareCore
 from firmware.deploy import Limits, Pms5005Host, Wiring, startup_frames
 from firmware.image import load_image_files
+from firmware.supervisor import FAULT_SIGNALS
 from hil.controllers import CONTROLLERS
 from hil.flash import scenario_image
 from hil.pms5005 import codec
@@ -26,7 +27,7 @@ from hil.scenario import Scenario, preset_scenario
 from plant_emulator.board import LOOP_PERIOD_S, SENSOR_PERIOD_S, BoardSetup, Pms5005Board
 
 
-def run(sc: Scenario, delay_ticks: int) -> tuple[float, float]:
+def run(sc: Scenario, delay_ticks: int) -> tuple[float, float, str]:
     image = load_image_files(scenario_image(sc))
     core = FirmwareCore(image.config, CONTROLLERS[sc.controller].factory(image.config))
     wiring = Wiring()
@@ -50,7 +51,9 @@ def run(sc: Scenario, delay_ticks: int) -> tuple[float, float]:
                 host.on_standard_packet(msg)
             elif isinstance(msg, codec.MotorSensorData):
                 pending = host.on_motor_packet(msg, k * sc.ts)
-    return board.plant.energy_j, board.plant.distance
+    faults = [name for bit, name in FAULT_SIGNALS if core.faults & bit]
+    why = f"; supervisor fault {', '.join(faults)} at step {core.fault_step}" if faults else ""
+    return board.plant.energy_j, board.plant.distance, why
 
 
 def main() -> int:
@@ -67,10 +70,10 @@ def main() -> int:
             sc = preset_scenario(preset, ts=SENSOR_PERIOD_S)
             if estimator is not None:               # a preset's own estimator wins over keywords
                 sc = replace(sc, estimator=estimator, command_delay=(delay if model_ms is None else model_ms) / 1000)
-            energy, distance = run(sc, round(delay / 1000 / LOOP_PERIOD_S))
+            energy, distance, why = run(sc, round(delay / 1000 / LOOP_PERIOD_S))
             model = f"model delay {sc.command_delay * 1000:3.0f} ms" if sc.estimator == "kalman" else ""
             print(f"{preset:22s} {sc.estimator:10s} {model:18s} command delay {delay:3d} ms: {energy:7.2f} J, "
-                  f"{distance:.2f} m of {sc.terrain.length_m:.1f} m")
+                  f"{distance:.2f} m of {sc.terrain.length_m:.1f} m{why}")
     return 0
 
 
