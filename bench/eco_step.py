@@ -34,10 +34,10 @@ class Recorder:
     def __init__(self, inner):
         self.inner, self.mode, self.rows = inner, inner.mode, []
 
-    def update(self, motor, speed_q, current_q, distance_counts):
+    def update(self, motor, speed_q, current_q, distance_counts, periods=1):
         if motor == 0:
             self.rows.append((speed_q, current_q, distance_counts))
-        return self.inner.update(motor, speed_q, current_q, distance_counts)
+        return self.inner.update(motor, speed_q, current_q, distance_counts, periods)
 
 
 def time_steps(ctl, rows, repeats: int) -> np.ndarray:

@@ -57,13 +57,15 @@ class FirmwareConfig:
 
 
 class Controller(Protocol):
-    """A controller as the core calls it, once per motor and period: speed in Q16 wheel rad/s,
-    signed current in Q16 A, distance in encoder counts along the path; returns the setpoint in
-    Q16 V (mode MODE_VOLTAGE) or Q16 A (MODE_CURRENT). Firmware controllers are integer-only;
+    """A controller as the core calls it, once per motor and step: speed in Q16 wheel rad/s,
+    signed current in Q16 A, distance in encoder counts along the path, `periods` the control
+    periods since the previous step (more than one after lost feedback: the controllers that
+    keep time, eco and the identification schedule, count them; the others need not); returns
+    the setpoint in Q16 V (mode MODE_VOLTAGE) or Q16 A (MODE_CURRENT). Firmware controllers are integer-only;
     host-side ones (tools/mpc_qp.py) implement the same protocol."""
     mode: int
 
-    def update(self, motor: int, speed_q: int, current_q: int, distance_counts: int) -> int: ...
+    def update(self, motor: int, speed_q: int, current_q: int, distance_counts: int, periods: int = 1) -> int: ...
 
 
 ControllerFactory = Callable[[FirmwareConfig], Controller]

@@ -19,7 +19,7 @@ class OpenLoop:
         lim = floor_q(config.voltage_limit)
         self.u_q = clamp(to_q(config.open_loop_voltage), -lim, lim)
 
-    def update(self, motor: int, speed_q: int, current_q: int, distance_counts: int) -> int:
+    def update(self, motor: int, speed_q: int, current_q: int, distance_counts: int, periods: int = 1) -> int:
         return self.u_q
 
 
@@ -33,7 +33,7 @@ class PidSpeed:
         self.loops = tuple(PidQ16(config.pid_kp, config.pid_ki, config.pid_kd, config.ts, -lim, lim)
                            for _ in range(2))
 
-    def update(self, motor: int, speed_q: int, current_q: int, distance_counts: int) -> int:
+    def update(self, motor: int, speed_q: int, current_q: int, distance_counts: int, periods: int = 1) -> int:
         return self.loops[motor].update(self.ref_q, speed_q)
 
 

@@ -73,6 +73,7 @@ class FirmwareCore:
         None: the last setpoints this step returned."""
         if periods < 1:
             raise ValueError(f"periods must be >= 1, got {periods}")
+        elapsed = periods                # for the controller: a filter restart below resets `periods`
         if applied is not None:
             self.command_q[0], self.command_q[1] = applied
         if self.kalman is not None:
@@ -106,7 +107,7 @@ class FirmwareCore:
             self.command_q[0] = self.command_q[1] = 0
             return 0, 0
         for m in (0, 1):
-            u = self.controller.update(m, self.speed_q[m], self.current_q[m], distance)
+            u = self.controller.update(m, self.speed_q[m], self.current_q[m], distance, elapsed)
             self.command_q[m] = clamp(u, -self.limit_q, self.limit_q)
         return self.command_q[0], self.command_q[1]
 

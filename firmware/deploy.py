@@ -91,10 +91,11 @@ class ScheduleController:
         self.schedule_q = [to_q(v) for v in volts]
         self.k = 0
 
-    def update(self, motor: int, speed_q: int, current_q: int, distance_counts: int) -> int:
-        u = self.schedule_q[self.k] if self.k < len(self.schedule_q) else 0
+    def update(self, motor: int, speed_q: int, current_q: int, distance_counts: int, periods: int = 1) -> int:
+        i = self.k + periods - 1                  # this step's period: lost ones are skipped, not delayed
+        u = self.schedule_q[i] if i < len(self.schedule_q) else 0
         if motor == 1:
-            self.k += 1
+            self.k = i + 1
         return u
 
 

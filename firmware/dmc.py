@@ -133,7 +133,7 @@ class _Dmc:
     def _bounds(self, x: list[int], bias: list[int]) -> tuple[int, int]:
         raise NotImplementedError
 
-    def update(self, motor: int, speed_q: int, current_q: int, distance_counts: int) -> int:
+    def update(self, motor: int, speed_q: int, current_q: int, distance_counts: int, periods: int = 1) -> int:
         t, x, b, wb = self.table, self.x[motor], self.bias[motor], self.wb
         sh, w = t.sh, t.w
         # 1-2: measured outputs and the filtered output bias.

@@ -41,8 +41,8 @@ feedback product |K| < 2^24 times |lateness| < 2^31: all inside int64. The perio
 at 2^(31 - t_frac) - 1 (10485 s at 20 ms with t_frac 12), so the lateness stays an int32.
 Preallocated: two counters; the step allocates nothing.
 
-Limitation: the core calls the controller once per step, also when feedback frames were lost in
-between (`FirmwareCore.step(periods > 1)`); the counter then runs behind by the lost periods.
+The clock counts the periods a step spans (`periods`: more than one after lost feedback), so a
+lost frame does not set it behind.
 """
 from __future__ import annotations
 
@@ -89,11 +89,10 @@ class Eco:
         self.k_max = INT32_MAX >> self.table.t_frac
         self.k = [0, 0]                                   # periods since the start, per motor
 
-    def update(self, motor: int, speed_q: int, current_q: int, distance_counts: int) -> int:
+    def update(self, motor: int, speed_q: int, current_q: int, distance_counts: int, periods: int = 1) -> int:
         t = self.table
-        k = self.k[motor]
-        if k < self.k_max:
-            self.k[motor] = k + 1
+        k = min(self.k[motor] + periods - 1, self.k_max)   # this sample's period, lost ones counted
+        self.k[motor] = min(k + 1, self.k_max)
         d = distance_counts
         if d >= t.finish:
             return 0                                      # across: coast, spend nothing more

@@ -356,3 +356,16 @@ def test_an_interrupted_can_deploy_still_writes_what_it_recorded(bus_server, bus
     summary = json.loads((out / "deploy.json").read_text())
     assert summary["failed"] == "KeyboardInterrupt" and summary["firmware"]["steps"] > 50
     assert (out / "can.blf").stat().st_size > 1000
+
+
+def test_the_identification_schedule_skips_the_periods_a_step_spans():
+    """A lost sensor packet: the schedule plays the entry of the period the step is in, so the
+    excitation stays on time instead of sliding."""
+    from firmware.deploy import ScheduleController
+    from firmware.fixedpoint import from_q
+    sched = ScheduleController([1.0, 2.0, 3.0, 4.0, 5.0])
+    played = []
+    for periods in (1, 1, 2, 1):
+        played.append([from_q(sched.update(m, 0, 0, 0, periods)) for m in (0, 1)])
+    assert played == [[1.0, 1.0], [2.0, 2.0], [4.0, 4.0], [5.0, 5.0]]
+    assert sched.update(0, 0, 0, 0) == 0          # past its end: 0 V

@@ -36,8 +36,8 @@ class Recorder:
     def __init__(self, inner):
         self.inner, self.mode, self.rows = inner, inner.mode, []
 
-    def update(self, motor, speed_q, current_q, distance_counts):
-        u = self.inner.update(motor, speed_q, current_q, distance_counts)
+    def update(self, motor, speed_q, current_q, distance_counts, periods=1):
+        u = self.inner.update(motor, speed_q, current_q, distance_counts, periods)
         if motor == 0:
             self.rows.append((speed_q, current_q, distance_counts, u))
         return u

@@ -203,10 +203,10 @@ def test_c_step_matches_python_bit_for_bit(ditch, tmp_path):
     distances = []
 
     class Recorder(Eco):
-        def update(self, motor, speed_q, current_q, distance_counts):
+        def update(self, motor, speed_q, current_q, distance_counts, periods=1):
             if motor == 0:
                 distances.append(distance_counts)
-            return super().update(motor, speed_q, current_q, distance_counts)
+            return super().update(motor, speed_q, current_q, distance_counts, periods)
 
     run_offline(make_scenario("eco", duration=15.0, deadline=14.0), wrap_controller=lambda inner: Recorder(cfg))
     # a late robot and one that rolls back before the start, too
@@ -276,3 +276,32 @@ def test_a_tampered_table_is_refused(table):
     files["eco.json"] = files["eco.json"].replace(b'"node_shift": 2', b'"node_shift": 3')
     with pytest.raises(ImageError, match="eco.json: sha256"):
         load_image_files(files)
+
+
+def test_lost_feedback_does_not_set_the_clock_behind():
+    """Every 10th feedback lost: the core tells the controller how many periods a step spans, and
+    eco's clock counts them, so it still arrives by the deadline. The counterfactual, an eco
+    that counts calls (the periods withheld from it), looks early by a tenth of the run, eases
+    off and arrives late, or not at all."""
+    class CountsCalls:
+        def __init__(self, inner):
+            self.inner, self.mode = inner, inner.mode
+
+        def update(self, motor, speed_q, current_q, distance_counts, periods=1):
+            return self.inner.update(motor, speed_q, current_q, distance_counts)
+
+    def lossy(wrap):
+        state = {"cmd": (0, 0), "missed": 0}
+
+        def step(k, core, plant, counts, adc):
+            if k % 10 == 9:
+                state["missed"] += 1
+            else:
+                state["cmd"] = core.step(counts, adc, periods=state["missed"] + 1)
+                state["missed"] = 0
+            return state["cmd"]
+        rec = run_offline(make_scenario("eco", duration=15.0, deadline=14.0), step=step, wrap_controller=wrap)
+        return rec.metrics()
+    m, naive = lossy(None), lossy(CountsCalls)
+    assert m["crossed"] and m["crossing_time_s"] <= 14.0
+    assert not naive["crossed"] or naive["crossing_time_s"] > 14.5      # 4.22 m of 4.3 at 15 s

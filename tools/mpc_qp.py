@@ -148,7 +148,7 @@ class MpcQp:
         self.z = res.x
         return float(res.x[self.iu])
 
-    def update(self, motor: int, speed_q: int, current_q: int, distance_counts: int) -> int:
+    def update(self, motor: int, speed_q: int, current_q: int, distance_counts: int, periods: int = 1) -> int:
         x, b, w = self.x[motor], self.bias[motor], self.w
         omega = from_q(speed_q) * self.gear
         b[w] += self.bias_filter * (omega - x[w] - b[w])
