@@ -105,7 +105,7 @@ def run_fault(fault: Fault, work: Path) -> dict[str, Any]:
     # The campaign's own processes (servers, gateway, restarted nodes) die with it, however it
     # dies, as a run's do (hil/reaper.py); the run's own are its runner's.
     reaper = Reaper(None)
-    plant_server = BusServer().start(on_spawn=reaper.watch)
+    plant_server = BusServer()
     fw_server = injector = None
     started: dict[str, Child] = {}
     restarted: list[subprocess.Popen[bytes]] = []
@@ -113,6 +113,7 @@ def run_fault(fault: Fault, work: Path) -> dict[str, Any]:
     fired = threading.Event()
     error = None
     try:
+        plant_server.start(on_spawn=reaper.watch)
         if fault.how == "inject":
             fw_server = BusServer().start(on_spawn=reaper.watch)
             with open(work / "injector.stderr", "wb") as err:
@@ -164,7 +165,7 @@ def run_fault(fault: Fault, work: Path) -> dict[str, Any]:
         stop_process(injector)
         if fw_server is not None:
             fw_server.stop()
-        plant_server.stop()
+        plant_server.stop()             # a server that never started stops as a no-op
         reaper.release()
     return judge(fault, work, error, restarted_idle)
 
